@@ -1,0 +1,49 @@
+# The two commands a fresh machine needs: `make test` and `make run`.
+# Every target bootstraps what it needs (apt packages, the virtualenv) idempotently.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+APT_PACKAGES := espeak-ng sox libsndfile1 ffmpeg
+APT_STAMP := .cache/apt.stamp
+
+.PHONY: test run lint deps apt clean lock
+
+$(APT_STAMP):
+	@missing=""; for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing apt packages:$$missing"; \
+	  SUDO=""; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; \
+	fi
+	@mkdir -p .cache && touch $@
+
+apt: $(APT_STAMP)
+
+$(STAMP): pyproject.toml requirements.lock
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -r requirements.lock
+	$(PY) -m pip install -q --no-deps -e .
+	@touch $@
+
+deps: apt $(STAMP)
+
+# Re-resolve the lock from pyproject's lower bounds (run by a developer, never by CI).
+lock:
+	$(PY) -m pip freeze --exclude-editable | grep -v '^speechmesh' > requirements.lock
+
+lint: deps
+	$(VENV)/bin/ruff check service tests benchmarks
+	$(VENV)/bin/ruff format --check service tests benchmarks
+
+test: deps
+	$(VENV)/bin/ruff check service tests benchmarks
+	$(VENV)/bin/python -m pytest -q
+
+run: deps
+	$(VENV)/bin/speechmesh demo
+
+clean:
+	rm -rf $(VENV) .cache .pytest_cache

@@ -1,0 +1,1 @@
+"""Face templates: the default head, ARKit blendshapes, users' avatars and basis fitting."""
