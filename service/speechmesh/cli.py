@@ -1,0 +1,163 @@
+"""The ``speechmesh`` command line: thin argument parsing over the library, errors printed for people."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from .errors import SpeechmeshError
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from .training import TrainSettings, train
+
+    overrides = {"epochs": args.epochs, "seed": args.seed, "batch_size": args.batch_size, "lr": args.lr,
+                 "text_model": args.text_model, "fps": args.fps, "patience": args.patience,
+                 "model_id": args.model_id}  # fmt: skip
+    if args.config:
+        settings = TrainSettings.from_file(args.config, **overrides)
+    else:
+        settings = TrainSettings(**{k: v for k, v in overrides.items() if v is not None})
+    if args.modalities or args.fusion:
+        settings.model = {**settings.model, **({"modalities": args.modalities} if args.modalities else {}),
+                          **({"fusion": args.fusion} if args.fusion else {})}  # fmt: skip
+    card = train(args.dataset, args.out, settings, cache_dir=args.cache, resume=not args.restart,
+                 log=lambda m: print(m, file=sys.stderr))  # fmt: skip
+    print(json.dumps({"model_dir": str(args.out), "best_epoch": card.training.get("best_epoch"),
+                      "best_val_loss": card.training.get("best_val_loss")}))  # fmt: skip
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from .evaluation import evaluate, write_report
+
+    result = evaluate(args.model, args.dataset, args.split, lips_file=args.lip_vertices,
+                      upper_file=args.upper_vertices, engine=args.engine, cache_dir=args.cache)  # fmt: skip
+    report = Path(args.report) if args.report else Path(args.model) / f"eval_{args.split}.json"
+    write_report(result, report)
+    summary = {k: v for k, v in result.items() if k != "per_clip"}
+    summary["report"] = str(report)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def cmd_export_onnx(args: argparse.Namespace) -> int:
+    from .onnx_export import export_onnx, parity_check
+
+    path = export_onnx(args.model_dir, args.out)
+    err = parity_check(args.model_dir, path)
+    print(json.dumps({"onnx": str(path), "max_abs_diff_vs_torch": err}))
+    return 0 if err <= 1e-4 else 1
+
+
+def cmd_import_livelink(args: argparse.Namespace) -> int:
+    from .datasets.livelink import import_livelink
+
+    manifest = import_livelink(args.csv, args.wav, args.out, subject=args.subject, split=args.split, fps=args.fps)
+    print(json.dumps({"manifest": str(manifest)}))
+    return 0
+
+
+def cmd_align(args: argparse.Namespace) -> int:
+    """Show what the front end makes of a clip: words, phones and notes."""
+    from .audio import decode_audio
+    from .features import resolve_words
+    from .words import phones_to_json, words_to_json
+
+    t0 = time.perf_counter()
+    audio = decode_audio(args.audio)
+    words, phones, transcript, source, unaligned, notes = resolve_words(
+        audio, text=args.text, transcribe_missing=not args.no_transcribe
+    )
+    print(json.dumps({"duration": audio.duration, "transcript": transcript, "source": source,
+                      "words": words_to_json(words), "phones": phones_to_json(phones) if args.phones else len(phones),
+                      "unaligned": unaligned, "notes": notes,
+                      "seconds": round(time.perf_counter() - t0, 3)}, indent=2))  # fmt: skip
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Until the service lands: align a real clip and print its timed words."""
+    shared = Path(__file__).resolve().parents[3].parent / "shared" / "speech"
+    clip = shared / "cmusphinx_goforward.wav"
+    if not clip.is_file():
+        print("demo clip not found; run `speechmesh align AUDIO --text ...` on a file of yours", file=sys.stderr)
+        return 1
+    ns = argparse.Namespace(audio=str(clip), text="go forward ten meters", no_transcribe=False, phones=False)
+    return cmd_align(ns)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="speechmesh", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("train", help="train the joint audio-text model on a dataset")
+    p.add_argument("--dataset", required=True, help="KIND:DIR, e.g. faceformer:/data/BIWI or manifest:corpus/")
+    p.add_argument("--out", required=True, help="model directory to write (resumes when it holds a checkpoint)")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--config", help="JSON training settings (fields of TrainSettings; 'model' for architecture)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--fps", type=float)
+    p.add_argument("--text-model", help="'minilm' (bundled) or a local Hugging Face folder, e.g. GPT-2")
+    p.add_argument("--modalities", choices=["audio+text", "audio", "text"], help="ablation: input modalities")
+    p.add_argument("--fusion", choices=["tensor", "concat"], help="ablation: fusion of the two branches")
+    p.add_argument("--patience", type=int, help="stop after N epochs without a better validation loss")
+    p.add_argument("--model-id")
+    p.add_argument("--cache", help="feature cache folder (default: OUT/cache)")
+    p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("evaluate", help="LVE, FDD, vertex and weight errors on a dataset split")
+    p.add_argument("--model", required=True)
+    p.add_argument("--dataset", required=True)
+    p.add_argument("--split", default="test_a")
+    p.add_argument("--lip-vertices", help="file of lip vertex indices (BIWI/VOCASET)")
+    p.add_argument("--upper-vertices", help="file of upper-face vertex indices (BIWI/VOCASET)")
+    p.add_argument("--engine", choices=["torch", "onnx"], default="torch")
+    p.add_argument("--report", help="where to write the JSON report (default MODEL/eval_SPLIT.json)")
+    p.add_argument("--cache")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("export-onnx", help="export a model directory to ONNX and check parity with torch")
+    p.add_argument("model_dir")
+    p.add_argument("--out")
+    p.set_defaults(func=cmd_export_onnx)
+
+    p = sub.add_parser("import-livelink", help="turn a Live Link Face CSV + WAV into a training manifest")
+    p.add_argument("--csv", required=True)
+    p.add_argument("--wav", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--subject", required=True)
+    p.add_argument("--split", default="train")
+    p.add_argument("--fps", type=float)
+    p.set_defaults(func=cmd_import_livelink)
+
+    p = sub.add_parser("align", help="print the timed words and phones the front end finds in a clip")
+    p.add_argument("audio")
+    p.add_argument("--text")
+    p.add_argument("--no-transcribe", action="store_true")
+    p.add_argument("--phones", action="store_true", help="list every phone")
+    p.set_defaults(func=cmd_align)
+
+    p = sub.add_parser("demo", help="a quick look at the front end on a real clip")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except SpeechmeshError as exc:
+        print(f"speechmesh: error: {exc.detail}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

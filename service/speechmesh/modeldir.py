@@ -1,0 +1,94 @@
+"""A model directory: ``model.safetensors`` (weights), ``model.json`` (the card), optionally ``model.onnx``.
+
+The card says everything a server needs to use the weights without the training code: architecture, frame
+rate, output space and basis names, the template the outputs belong to, style names and the text model.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from .errors import ModelDirError
+from .model import JointAudioTextModel, ModelConfig
+
+CARD_FORMAT = "speechmesh-model/1"
+WEIGHTS_FILE = "model.safetensors"
+CARD_FILE = "model.json"
+ONNX_FILE = "model.onnx"
+
+
+@dataclass
+class ModelCard:
+    """What ``model.json`` holds."""
+
+    id: str
+    config: ModelConfig
+    fps: float = 25.0
+    output_space: str = "weights"  # "weights" (basis weights) or "offsets" (3V vertex offsets)
+    basis_names: list[str] = field(default_factory=list)
+    template: str | None = "default"  # "default" = speechmesh's own head; else a path or dataset subject
+    styles: list[str] = field(default_factory=list)
+    text_model: str = "minilm"
+    training: dict[str, Any] = field(default_factory=dict)
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["config"] = self.config.to_dict()
+        return {"format": CARD_FORMAT, **d}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> ModelCard:
+        d = dict(d)
+        if d.pop("format", CARD_FORMAT) != CARD_FORMAT:
+            raise ModelDirError(f"model.json is not a {CARD_FORMAT} card")
+        d["config"] = ModelConfig.from_dict(d["config"])
+        return cls(**d)
+
+
+def save_model_dir(path: str | Path, model: JointAudioTextModel, card: ModelCard) -> Path:
+    out = Path(path)
+    out.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
+    save_file(state, str(out / WEIGHTS_FILE), metadata={"model_id": card.id})
+    write_card(out, card)
+    return out
+
+
+def write_card(path: str | Path, card: ModelCard) -> None:
+    (Path(path) / CARD_FILE).write_text(json.dumps(card.to_json(), indent=2) + "\n")
+
+
+def read_card(path: str | Path) -> ModelCard:
+    card_path = Path(path) / CARD_FILE
+    if not card_path.is_file():
+        raise ModelDirError(f"{card_path} is missing; a model directory needs {CARD_FILE} and {WEIGHTS_FILE}.")
+    try:
+        return ModelCard.from_json(json.loads(card_path.read_text()))
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise ModelDirError(f"{card_path} is not a valid model card: {exc}") from None
+
+
+def load_model_dir(path: str | Path) -> tuple[JointAudioTextModel, ModelCard]:
+    """Load weights and card; the model comes back in eval mode on CPU."""
+    card = read_card(path)
+    weights = Path(path) / WEIGHTS_FILE
+    if not weights.is_file():
+        raise ModelDirError(f"{weights} is missing; train a model or point at a model directory.")
+    model = JointAudioTextModel(card.config)
+    try:
+        model.load_state_dict(load_file(str(weights)))
+    except RuntimeError as exc:
+        raise ModelDirError(f"{weights} does not match the architecture in {CARD_FILE}: {exc}") from None
+    model.eval()
+    return model, card
+
+
+def state_to_cpu(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}

@@ -1,0 +1,106 @@
+"""Export a model directory to ONNX (dynamic batch and time axes) and run it with ONNX Runtime."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .errors import ModelDirError
+from .model import JointAudioTextModel
+from .modeldir import ONNX_FILE, load_model_dir
+
+INPUT_NAMES = ["mel", "text", "style", "lengths", "text_present"]
+OUTPUT_NAMES = ["output"]
+
+
+def example_inputs(model: JointAudioTextModel, batch: int = 2, frames: int = 50) -> tuple[torch.Tensor, ...]:
+    cfg = model.cfg
+    return (
+        torch.zeros(batch, frames, cfg.n_mels),
+        torch.zeros(batch, frames, cfg.text_dim),
+        torch.full((batch, cfg.n_styles), 1.0 / cfg.n_styles),
+        torch.full((batch,), frames, dtype=torch.int64),
+        torch.ones(batch),
+    )
+
+
+def export_onnx(model_dir: str | Path, out: str | Path | None = None) -> Path:
+    """Write ``model.onnx`` beside the weights (or to ``out``) and return its path."""
+    model, _ = load_model_dir(model_dir)
+    path = Path(out) if out else Path(model_dir) / ONNX_FILE
+    dynamic = {
+        "mel": {0: "batch", 1: "frames"},
+        "text": {0: "batch", 1: "frames"},
+        "style": {0: "batch"},
+        "lengths": {0: "batch"},
+        "text_present": {0: "batch"},
+        "output": {0: "batch", 1: "frames"},
+    }
+    with warnings.catch_warnings(), torch.no_grad():
+        # The TorchScript exporter handles LSTMs with dynamic lengths; its deprecation notice is noise here.
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            model,
+            example_inputs(model),
+            str(path),
+            input_names=INPUT_NAMES,
+            output_names=OUTPUT_NAMES,
+            dynamic_axes=dynamic,
+            opset_version=17,
+            dynamo=False,
+        )
+    return path
+
+
+class OnnxRunner:
+    """The exported network under ONNX Runtime; same call as the torch model, numpy in and out."""
+
+    def __init__(self, path: str | Path, threads: int = 1) -> None:
+        import onnxruntime as ort
+
+        if not Path(path).is_file():
+            raise ModelDirError(f"{path} is missing; run `speechmesh export-onnx MODEL_DIR` first.")
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+        self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+    def __call__(
+        self,
+        mel: np.ndarray,
+        text: np.ndarray,
+        style: np.ndarray,
+        lengths: np.ndarray,
+        text_present: np.ndarray,
+    ) -> np.ndarray:
+        feeds = {
+            "mel": mel.astype(np.float32),
+            "text": text.astype(np.float32),
+            "style": style.astype(np.float32),
+            "lengths": lengths.astype(np.int64),
+            "text_present": text_present.astype(np.float32),
+        }
+        return self.session.run(OUTPUT_NAMES, feeds)[0]
+
+
+def parity_check(model_dir: str | Path, onnx_path: str | Path, frames: tuple[int, ...] = (37, 120)) -> float:
+    """Max abs difference between torch and ONNX Runtime on a random padded batch of two lengths."""
+    from .inference import BatchInputs, run_torch
+
+    model, _ = load_model_dir(model_dir)
+    cfg = model.cfg
+    rng = np.random.default_rng(0)
+    t = max(frames)
+    batch = BatchInputs(
+        mel=(rng.standard_normal((len(frames), t, cfg.n_mels)) * 20 - 40).astype(np.float32),
+        text=rng.standard_normal((len(frames), t, cfg.text_dim)).astype(np.float32),
+        style=np.full((len(frames), cfg.n_styles), 1.0 / cfg.n_styles, np.float32),
+        lengths=np.array(frames, np.int64),
+        text_present=np.ones(len(frames), np.float32),
+    )
+    ref = run_torch(model, batch)
+    got = OnnxRunner(onnx_path)(batch.mel, batch.text, batch.style, batch.lengths, batch.text_present)
+    return float(np.abs(ref - got).max())

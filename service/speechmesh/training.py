@@ -1,0 +1,295 @@
+"""Training (§4.2.3): Adam at 1e-4, batch 1, MSE of eq. 4, validation each epoch, best checkpoint kept.
+
+Resumable (``checkpoint.pt`` after every epoch holds model, optimiser, RNG states and history), seeded and
+deterministic on CPU. Features are computed once per clip and cached, since alignment and the language model
+cost far more than a training step.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .audio import decode_audio
+from .datasets import Dataset, Example, load_dataset, load_target
+from .errors import DatasetError
+from .features import ClipFeatures, cache_key, extract_features, load_features, save_features
+from .inference import BatchInputs, collate
+from .model import JointAudioTextModel, ModelConfig, count_parameters
+from .modeldir import ModelCard, save_model_dir
+from .styles import style_vector
+from .text_features import text_model_info
+
+CHECKPOINT_FILE = "checkpoint.pt"
+
+
+@dataclass
+class TrainSettings:
+    epochs: int = 100
+    lr: float = 1e-4
+    batch_size: int = 1
+    seed: int = 0
+    fps: float = 25.0
+    text_model: str = "minilm"
+    model: dict = field(default_factory=dict)  # ModelConfig overrides, e.g. {"modalities": "audio"}
+    val_split: str = "val"
+    patience: int = 0  # stop after this many epochs without a better validation loss (0: never)
+    model_id: str = "speechmesh-model"
+    max_audio_seconds: float = 120.0
+
+    @classmethod
+    def from_file(cls, path: str | Path, **overrides: object) -> TrainSettings:
+        data = json.loads(Path(path).read_text())
+        data.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(**data)
+
+
+@dataclass
+class Prepared:
+    """A clip ready for training: its features, its target at the model's frame rate and its style vector."""
+
+    example: Example
+    features: ClipFeatures
+    target: np.ndarray  # T × D
+
+
+def prepare(
+    dataset: Dataset,
+    examples: Sequence[Example],
+    settings: TrainSettings,
+    cache_dir: Path,
+    styles: Sequence[str],
+    desc: str = "features",
+) -> list[tuple[Prepared, np.ndarray]]:
+    """Features and targets for each example, from the cache when they were computed before."""
+    out = []
+    for ex in tqdm(examples, desc=desc, unit="clip", file=sys.stderr, disable=not examples):
+        key = cache_key(
+            str(ex.audio_path), ex.audio_path.stat().st_mtime_ns if ex.audio_path.exists() else 0,
+            ex.transcript, [w.__dict__ for w in ex.words or []], settings.fps, settings.text_model,
+        )  # fmt: skip
+        path = cache_dir / f"{key}.npz"
+        if path.is_file():
+            features = load_features(path)
+        else:
+            if not ex.audio_path.is_file():
+                raise DatasetError(f"audio file {ex.audio_path} of example {ex.id!r} is missing")
+            audio = decode_audio(ex.audio_path, max_seconds=settings.max_audio_seconds)
+            features = extract_features(
+                audio,
+                fps=settings.fps,
+                text=ex.transcript,
+                words=ex.words,
+                phones=ex.phones,
+                text_model=settings.text_model,
+            )
+            save_features(path, features)
+        target = load_target(ex, dataset, settings.fps)
+        n = min(features.n_frames, target.shape[0])
+        if n < 0.9 * max(features.n_frames, target.shape[0]):
+            raise DatasetError(
+                f"{ex.target_path} has {target.shape[0]} frames at {settings.fps} fps but its audio "
+                f"{ex.audio_path} has {features.n_frames}; the target does not match the audio."
+            )
+        features = trim(features, n)
+        seen = ex.subject in styles
+        out.append((Prepared(ex, features, target[:n]), style_vector(styles, ex.subject if seen else None)))
+    return out
+
+
+def trim(f: ClipFeatures, n: int) -> ClipFeatures:
+    if f.n_frames == n:
+        return f
+    return ClipFeatures(f.mel[:n], f.text[:n], f.words, f.phones, f.text_present, f.transcript, f.word_source)
+
+
+def to_tensors(batch: BatchInputs) -> tuple[torch.Tensor, ...]:
+    return tuple(
+        torch.from_numpy(a) for a in (batch.mel, batch.text, batch.style, batch.lengths, batch.text_present)
+    )
+
+
+def padded_targets(items: Sequence[Prepared]) -> torch.Tensor:
+    t = max(p.target.shape[0] for p in items)
+    out = np.zeros((len(items), t, items[0].target.shape[1]), np.float32)
+    for i, p in enumerate(items):
+        out[i, : p.target.shape[0]] = p.target
+    return torch.from_numpy(out)
+
+
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """Eq. 4 averaged over valid frames and output channels (the same minimiser, a scale-free loss)."""
+    mask = (torch.arange(pred.shape[1]).unsqueeze(0) < lengths.unsqueeze(1)).to(pred.dtype).unsqueeze(-1)
+    return ((pred - target) ** 2 * mask).sum() / (mask.sum() * pred.shape[-1])
+
+
+def evaluate_loss(model: JointAudioTextModel, items: Sequence[tuple[Prepared, np.ndarray]]) -> float:
+    model.eval()
+    total, frames = 0.0, 0
+    with torch.inference_mode():
+        for prepared, style in items:
+            batch = collate([(prepared.features, style)])
+            pred = model(*to_tensors(batch))
+            loss = masked_mse(pred, padded_targets([prepared]), torch.from_numpy(batch.lengths))
+            total += float(loss) * prepared.target.shape[0]
+            frames += prepared.target.shape[0]
+    return total / max(frames, 1)
+
+
+def mel_statistics(items: Sequence[tuple[Prepared, np.ndarray]]) -> tuple[torch.Tensor, torch.Tensor]:
+    mel = np.concatenate([p.features.mel for p, _ in items])
+    return torch.from_numpy(mel.mean(0)), torch.from_numpy(mel.std(0))
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    torch.use_deterministic_algorithms(True)
+
+
+def train(
+    dataset_spec: str,
+    out_dir: str | Path,
+    settings: TrainSettings,
+    *,
+    cache_dir: str | Path | None = None,
+    resume: bool = True,
+    log=print,
+) -> ModelCard:
+    """Train on ``KIND:DIR`` and write a model directory; returns its card."""
+    seed_everything(settings.seed)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    dataset = load_dataset(dataset_spec)
+    train_examples = dataset.split("train")
+    if not train_examples:
+        raise DatasetError(f"{dataset_spec} has no examples in the 'train' split")
+    val_examples = dataset.split(settings.val_split)
+    styles = dataset.subjects("train")
+    text_info = text_model_info(settings.text_model)
+    cfg = ModelConfig.from_dict(
+        {
+            **settings.model,
+            "text_dim": text_info.dim,
+            "n_styles": len(styles),
+            "output_dim": dataset.output_dim,
+        }
+    )
+    cache = Path(cache_dir) if cache_dir else out / "cache"
+    train_items = prepare(dataset, train_examples, settings, cache, styles, desc="train features")
+    val_items = prepare(dataset, val_examples, settings, cache, styles, desc="val features")
+
+    model = JointAudioTextModel(cfg)
+    model.set_mel_statistics(*mel_statistics(train_items))
+    optimiser = torch.optim.Adam(model.parameters(), lr=settings.lr)
+    state = {"epoch": 0, "best_val": math.inf, "best_epoch": 0, "history": [], "seconds": 0.0}
+    ckpt_path = out / CHECKPOINT_FILE
+    if resume and ckpt_path.is_file():
+        ckpt = torch.load(ckpt_path, weights_only=False)
+        model.load_state_dict(ckpt["model"])
+        optimiser.load_state_dict(ckpt["optimiser"])
+        state = ckpt["state"]
+        torch.set_rng_state(ckpt["torch_rng"])
+        log(f"resumed from {ckpt_path} after epoch {state['epoch']}")
+    rng = np.random.default_rng(settings.seed)
+    for _ in range(state["epoch"]):
+        rng.permutation(len(train_items))  # replay the shuffles of the epochs already done
+        rng.random(len(train_items))
+    log(
+        f"training {count_parameters(model):,} parameters on {len(train_items)} clips "
+        f"({sum(p.target.shape[0] for p, _ in train_items) / settings.fps / 60:.1f} min), "
+        f"validating on {len(val_items)}; styles: {', '.join(styles)}"
+    )
+    card = ModelCard(
+        id=settings.model_id,
+        config=cfg,
+        fps=settings.fps,
+        output_space=dataset.output_space,
+        basis_names=list(dataset.basis_names),
+        template=dataset.template_ref,
+        styles=list(styles),
+        text_model=settings.text_model,
+    )
+    if dataset.templates:
+        np.savez_compressed(out / "templates.npz", **dataset.templates)
+
+    while state["epoch"] < settings.epochs:
+        epoch = state["epoch"] + 1
+        started = time.perf_counter()
+        model.train()
+        order = rng.permutation(len(train_items))
+        drop = rng.random(len(train_items)) < cfg.text_dropout
+        losses = []
+        bar = tqdm(range(0, len(order), settings.batch_size), desc=f"epoch {epoch}/{settings.epochs}",
+                   unit="batch", file=sys.stderr, leave=False)  # fmt: skip
+        for start in bar:
+            idx = order[start : start + settings.batch_size]
+            items = [train_items[i] for i in idx]
+            batch = collate([(p.features, s) for p, s in items])
+            batch.text_present = batch.text_present * (~drop[idx]).astype(np.float32)
+            pred = model(*to_tensors(batch))
+            loss = masked_mse(pred, padded_targets([p for p, _ in items]), torch.from_numpy(batch.lengths))
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            losses.append(loss.item())
+            bar.set_postfix(loss=f"{np.mean(losses[-50:]):.5f}")
+        train_loss = float(np.mean(losses))
+        val_loss = evaluate_loss(model, val_items) if val_items else train_loss
+        state["seconds"] += time.perf_counter() - started
+        state["epoch"] = epoch
+        state["history"].append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss})
+        improved = val_loss < state["best_val"]
+        if improved:
+            state["best_val"], state["best_epoch"] = val_loss, epoch
+            card.training = training_summary(dataset_spec, settings, train_items, val_items, state)
+            save_model_dir(out, model, card)
+        log(f"epoch {epoch}: train {train_loss:.6f}  val {val_loss:.6f}{'  (best)' if improved else ''}")
+        torch.save(
+            {
+                "model": model.state_dict(),
+                "optimiser": optimiser.state_dict(),
+                "state": state,
+                "torch_rng": torch.get_rng_state(),
+            },
+            ckpt_path.with_suffix(".tmp"),
+        )
+        ckpt_path.with_suffix(".tmp").replace(ckpt_path)
+        if settings.patience and epoch - state["best_epoch"] >= settings.patience:
+            log(f"validation loss has not improved for {settings.patience} epochs; stopping")
+            break
+    card.training = training_summary(dataset_spec, settings, train_items, val_items, state)
+    from .modeldir import read_card, write_card
+
+    best = read_card(out)
+    best.training = card.training
+    write_card(out, best)
+    return best
+
+
+def training_summary(spec: str, settings: TrainSettings, train_items, val_items, state: dict) -> dict:
+    return {
+        "dataset": spec,
+        "train_clips": len(train_items),
+        "val_clips": len(val_items),
+        "train_minutes": round(sum(p.target.shape[0] for p, _ in train_items) / settings.fps / 60, 2),
+        "epochs": state["epoch"],
+        "best_epoch": state["best_epoch"],
+        "best_val_loss": state["best_val"],
+        "seconds": round(state["seconds"], 1),
+        "lr": settings.lr,
+        "batch_size": settings.batch_size,
+        "seed": settings.seed,
+        "history": state["history"],
+    }

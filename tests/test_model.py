@@ -1,0 +1,149 @@
+"""The network of Fan et al. 2022: dimensions, batching exactness, ablations, styles, overfitting, ONNX."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from speechmesh.errors import UnknownStyleError
+from speechmesh.model import JointAudioTextModel, ModelConfig, count_parameters, tensor_fusion
+from speechmesh.modeldir import ModelCard, load_model_dir, save_model_dir
+from speechmesh.onnx_export import OnnxRunner, export_onnx, parity_check
+from speechmesh.styles import style_vector
+
+
+def lstm_params(inp: int, hidden: int) -> int:
+    return 4 * (inp * hidden + hidden * hidden + 2 * hidden)  # PyTorch keeps two bias vectors
+
+
+def linear(inp: int, out: int) -> int:
+    return inp * out + out
+
+
+def test_parameter_count_matches_the_papers_dimensions():
+    # BIWI as in §4.2: GPT-2 small (768), six training subjects, 23370 vertices × 3 = 70110 outputs.
+    cfg = ModelConfig(text_dim=768, n_styles=6, output_dim=70110)
+    model = JointAudioTextModel(cfg)
+    expected = (
+        4 * (128 * 128 * 3 + 128)  # four dilated convolutions, 128 filters, kernel 3
+        + linear(128 + 6, 128)  # style concat, FC 128
+        + linear(768, 128) + linear(128, 64) + lstm_params(64, 64)  # text encoder
+        + linear(129 * 65, 128)  # decoder FC over the 8385-d tensor fusion
+        + 2 * lstm_params(128, 128) + 2 * lstm_params(256, 128)  # two bidirectional LSTMs of 128
+        + linear(256, 70110)
+    )  # fmt: skip
+    assert count_parameters(model) == expected
+    assert cfg.fused_dim == 8385
+    assert [c.dilation[0] for c in model.audio_encoder.convs] == [1, 2, 4, 8]
+
+
+def test_tensor_fusion_is_the_outer_product_with_a_constant_one():
+    a = torch.tensor([[[2.0, 3.0]]])
+    t = torch.tensor([[[5.0]]])
+    fused = tensor_fusion(a, t)
+    # [2, 3, 1] ⊗ [5, 1] flattened row-major
+    assert fused.tolist() == [[[10.0, 2.0, 15.0, 3.0, 5.0, 1.0]]]
+
+
+def random_batch(cfg: ModelConfig, lengths: list[int], seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    t = max(lengths)
+    b = len(lengths)
+    return (
+        torch.randn(b, t, cfg.n_mels, generator=g) * 20 - 40,
+        torch.randn(b, t, cfg.text_dim, generator=g),
+        torch.eye(cfg.n_styles)[torch.arange(b) % cfg.n_styles],
+        torch.tensor(lengths),
+        torch.ones(b),
+    )
+
+
+@pytest.mark.parametrize("variant", [
+    {}, {"modalities": "audio"}, {"modalities": "text"}, {"fusion": "concat"},
+])  # fmt: skip
+def test_output_shape_and_padded_batch_equals_each_sequence_alone(variant):
+    cfg = ModelConfig(text_dim=48, n_styles=3, output_dim=12, **variant)
+    model = JointAudioTextModel(cfg).eval()
+    lengths = [90, 41, 7]
+    mel, text, style, lens, present = random_batch(cfg, lengths)
+    with torch.no_grad():
+        out = model(mel, text, style, lens, present)
+        assert out.shape == (3, 90, 12)
+        for i, n in enumerate(lengths):
+            alone = model(mel[i : i + 1, :n], text[i : i + 1, :n], style[i : i + 1], lens[i : i + 1], present[i : i + 1])
+            assert torch.allclose(alone[0], out[i, :n], atol=1e-5)
+            assert torch.all(out[i, n:] == 0)
+
+
+def test_blanking_text_removes_the_text_branch():
+    cfg = ModelConfig(text_dim=16, n_styles=2, output_dim=4)
+    model = JointAudioTextModel(cfg).eval()
+    mel, text, style, lens, _ = random_batch(cfg, [30])
+    with torch.no_grad():
+        a = model(mel, text, style, lens, torch.zeros(1))
+        b = model(mel, torch.randn_like(text), style, lens, torch.zeros(1))
+        c = model(mel, text, style, lens, torch.ones(1))
+    assert torch.allclose(a, b)  # audio-only output ignores whatever is in the text input
+    assert not torch.allclose(a, c)
+
+
+def test_style_changes_the_output_and_mixes_are_convex():
+    styles = ["calm", "lively", "tense"]
+    assert style_vector(styles, "lively").tolist() == [0, 1, 0]
+    assert style_vector(styles, "LIVELY").tolist() == [0, 1, 0]
+    assert np.allclose(style_vector(styles, None), [1 / 3] * 3)
+    assert np.allclose(style_vector(styles, '{"calm": 0.25, "tense": 0.75}'), [0.25, 0, 0.75])
+    with pytest.raises(UnknownStyleError, match="valid styles are: calm, lively, tense"):
+        style_vector(styles, "grumpy")
+    with pytest.raises(UnknownStyleError, match="sum to 1"):
+        style_vector(styles, {"calm": 0.5})
+    with pytest.raises(UnknownStyleError, match="negative"):
+        style_vector(styles, {"calm": 1.5, "tense": -0.5})
+    with pytest.raises(UnknownStyleError, match="not valid JSON"):
+        style_vector(styles, "{calm")
+    cfg = ModelConfig(text_dim=8, n_styles=3, output_dim=4)
+    model = JointAudioTextModel(cfg).eval()
+    mel, text, _, lens, present = random_batch(cfg, [20])
+    with torch.no_grad():
+        outs = [model(mel, text, torch.from_numpy(style_vector(styles, s))[None], lens, present) for s in styles]
+    assert not torch.allclose(outs[0], outs[1])
+
+
+def test_model_overfits_one_sequence():
+    torch.manual_seed(0)
+    cfg = ModelConfig(text_dim=32, n_styles=1, output_dim=8, text_dropout=0.0)
+    model = JointAudioTextModel(cfg)
+    t = 80
+    mel, text, style, lens, present = random_batch(cfg, [t], seed=1)
+    time = torch.linspace(0, 4 * np.pi, t)
+    target = torch.stack([torch.sin(time * (k + 1) / 3) * 0.5 for k in range(8)], dim=-1)[None]
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(400):
+        loss = ((model(mel, text, style, lens, present) - target) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < losses[0] / 100
+
+
+def test_model_directory_round_trip_and_onnx_parity(tmp_path):
+    cfg = ModelConfig(text_dim=24, n_styles=2, output_dim=10)
+    model = JointAudioTextModel(cfg)
+    model.set_mel_statistics(torch.full((128,), -40.0), torch.full((128,), 15.0))
+    card = ModelCard(id="unit", config=cfg, styles=["a", "b"], basis_names=[f"s{i}" for i in range(10)])
+    save_model_dir(tmp_path, model, card)
+    loaded, loaded_card = load_model_dir(tmp_path)
+    assert loaded_card.styles == ["a", "b"] and loaded_card.config == cfg
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, loaded.state_dict()[k])
+    onnx_path = export_onnx(tmp_path)
+    assert parity_check(tmp_path, onnx_path) <= 1e-4
+    # dynamic axes: a batch size and length the export never saw
+    mel, text, style, lens, present = random_batch(cfg, [233, 5, 64])
+    with torch.no_grad():
+        ref = loaded(mel, text, style, lens, present).numpy()
+    got = OnnxRunner(onnx_path)(mel.numpy(), text.numpy(), style.numpy(), lens.numpy(), present.numpy())
+    assert np.abs(ref - got).max() <= 1e-4
