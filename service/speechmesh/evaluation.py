@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .datasets.faceformer import read_index_file
 from .errors import DatasetError, TemplateError
 from .face.arkit import UPPER_FACE_BLENDSHAPES
 
@@ -51,15 +52,6 @@ def weight_errors(pred: np.ndarray, gt: np.ndarray, names: Sequence[str]) -> dic
         "weight_mae_lower": float(np.mean(lower)) if lower else None,
         "weight_mae_per_shape": per,
     }
-
-
-def read_indices(path: str | Path) -> np.ndarray:
-    """Vertex indices from a text file (whitespace or comma separated), as CodeTalker's ``regions/*.txt``."""
-    try:
-        text = Path(path).read_text()
-        return np.array([int(tok) for tok in text.replace(",", " ").split()], dtype=np.int64)
-    except (OSError, ValueError) as exc:
-        raise DatasetError(f"cannot read vertex indices from {path}: {exc}") from None
 
 
 def sequence_metrics(
@@ -111,7 +103,7 @@ def evaluate(
     dataset = load_dataset(dataset_spec)
     examples = dataset.split(split)
     if not examples:
-        raise DatasetError(f"split {split!r} of {dataset_spec} is empty; splits present: {sorted(split_names(dataset))}")
+        raise DatasetError(f"split {split!r} of {dataset_spec} is empty; splits present: {dataset.split_names()}")
     if dataset.output_space != card.output_space or dataset.output_dim != card.config.output_dim:
         raise DatasetError(
             f"model outputs {card.output_space} × {card.config.output_dim} but the dataset holds "
@@ -137,14 +129,9 @@ def evaluate(
             "per_clip": per_clip}  # fmt: skip
 
 
-def split_names(dataset) -> set[str]:
-    return {e.split for e in dataset.examples}
-
-
 def regions_for(card, dataset, lips_file, upper_file) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
     """Lip and upper-face vertex sets (and the basis, for weight models) for the vertex metrics."""
-    lips = read_indices(lips_file) if lips_file else getattr(dataset, "regions", {}).get("lips")
-    upper = read_indices(upper_file) if upper_file else getattr(dataset, "regions", {}).get("upper_face")
+    n_vertices = dataset.output_dim // 3 if dataset.output_space == "offsets" else 0
     basis = None
     if card.output_space == "weights" and card.template == "default":
         from .face.default import default_template
@@ -152,10 +139,14 @@ def regions_for(card, dataset, lips_file, upper_file) -> tuple[np.ndarray | None
         template = default_template()
         if list(template.basis_names) != list(card.basis_names):
             raise TemplateError("the default head's blendshapes do not match the model's basis names")
-        basis = template.basis
+        basis, n_vertices = template.basis, template.n_vertices
+    lips = read_index_file(Path(lips_file), n_vertices) if lips_file else dataset.regions.get("lips")
+    upper = read_index_file(Path(upper_file), n_vertices) if upper_file else dataset.regions.get("upper_face")
+    if basis is not None:
         lips = lips if lips is not None else template.region("lips")
         upper = upper if upper is not None else template.region("upper_face")
     return lips, upper, basis
+
 
 
 def write_report(result: dict[str, object], path: str | Path) -> None:

@@ -128,7 +128,7 @@ def save_features(path: Path, f: ClipFeatures) -> None:
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, mel=f.mel, text=f.text.astype(np.float16), meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
+    np.savez(tmp, mel=f.mel, text=f.text, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
     tmp.replace(path)  # atomic, so an interrupted run never leaves a half-written cache entry
 
 
