@@ -94,6 +94,11 @@ def parse_words(value: str | bytes | Sequence[dict], duration: float | None = No
                 f"words[{i}] ({text!r}) starts at {start} s, before words[{i - 1}] ({words[-1].word!r}) "
                 f"at {words[-1].start} s; list words in time order."
             )
+        if duration is not None and start >= duration:
+            raise InvalidWordsError(
+                f"words[{i}] ({text!r}) starts at {start} s, at or after the audio ends ({duration:.3f} s); "
+                "times are in seconds from the start of the audio."
+            )
         if duration is not None and end > duration + END_TOLERANCE_S:
             raise InvalidWordsError(
                 f"words[{i}] ({text!r}) ends at {end} s, after the audio ends ({duration:.3f} s); "

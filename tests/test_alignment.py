@@ -1,0 +1,292 @@
+"""Forced alignment with pocketsphinx on the real speech clips in ../shared/speech."""
+
+from __future__ import annotations
+
+import csv
+import threading
+from itertools import pairwise
+from pathlib import Path
+
+import librosa
+import numpy as np
+import pytest
+
+from speechmesh.alignment import Alignment, align, guess_pronunciation, phones_for_words
+from speechmesh.audio import Audio, audio_from_array, decode_audio
+from speechmesh.errors import InvalidTextError
+from speechmesh.text import normalise_transcript
+from speechmesh.words import Word
+
+SPEECH = Path(__file__).resolve().parents[1].parent / "shared" / "speech"
+ARPABET = set(
+    "AA AE AH AO AW AY B CH D DH EH ER EY F G HH IH IY JH K L M N NG OW OY P R S SH T TH UH UW V W Y Z ZH".split()
+)
+
+
+def _manifest() -> list[dict]:
+    with open(SPEECH / "manifest.tsv", newline="") as f:
+        return list(csv.DictReader(f, delimiter="\t"))
+
+
+CLIPS = _manifest()
+
+
+@pytest.fixture(scope="module")
+def audio_by_file() -> dict[str, Audio]:
+    return {row["file"]: decode_audio(SPEECH / row["file"]) for row in CLIPS}
+
+
+def _check_timing(result: Alignment, duration: float) -> None:
+    """The invariants every successful alignment must hold."""
+    assert result.ok, result.message
+    previous_end = 0.0
+    for w in result.words:
+        assert 0.0 <= w.start < w.end <= duration + 1e-9, w
+        assert w.start >= previous_end - 1e-9, (w, previous_end)  # in order, never overlapping
+        previous_end = w.end
+    assert result.phones, "no phones"
+    for p in result.phones:
+        word = result.words[p.word_index]
+        assert word.start - 1e-9 <= p.start < p.end <= word.end + 1e-9, (p, word)
+        assert p.phone in ARPABET, p  # stress digits stripped, no SIL or fillers
+    for k in range(len(result.words)):
+        assert any(p.word_index == k for p in result.phones), f"word {k} has no phones"
+
+
+def test_manifest_lists_every_clip():
+    assert len(CLIPS) == len(list(SPEECH.glob("*.wav"))) >= 8
+
+
+@pytest.mark.parametrize("row", CLIPS, ids=[r["file"] for r in CLIPS])
+def test_aligns_every_clip_with_its_transcript(row, audio_by_file):
+    audio = audio_by_file[row["file"]]
+    result = align(audio, row["transcript"])
+    _check_timing(result, audio.duration)
+    assert [w.word for w in result.words] == normalise_transcript(row["transcript"])
+    assert result.unaligned == []
+    # Words take up most of the speech: a read sentence is not mostly silence.
+    spoken = sum(w.end - w.start for w in result.words)
+    assert spoken > 0.5 * audio.duration
+    # Words have plausible lengths (over 30 ms, under 1.5 s) and phones at least one 10 ms frame.
+    assert all(0.03 <= w.end - w.start <= 1.5 for w in result.words), result.words
+    assert all(p.end - p.start >= 0.0099 for p in result.phones)
+
+
+def test_leading_silence_shifts_every_word_by_its_length(audio_by_file):
+    row = CLIPS[0]
+    audio = audio_by_file[row["file"]]
+    base = align(audio, row["transcript"])
+    pad = 0.75
+    padded = audio_from_array(np.concatenate([np.zeros(int(pad * 16000), np.float32), audio.samples]), 16000)
+    shifted = align(padded, row["transcript"])
+    _check_timing(shifted, padded.duration)
+    starts = np.array([w.start for w in shifted.words]) - np.array([w.start for w in base.words])
+    assert np.median(np.abs(starts - pad)) <= 0.02
+    assert np.max(np.abs(starts - pad)) <= 0.06
+
+
+def test_a_word_not_in_the_dictionary_and_not_spoken_is_left_out_and_reported(audio_by_file):
+    row = next(r for r in CLIPS if r["file"] == "cmusphinx_goforward.wav")
+    audio = audio_by_file[row["file"]]
+    reference = align(audio, row["transcript"])
+    result = align(audio, "go zorblax forward ten meters")
+    _check_timing(result, audio.duration)
+    assert result.unaligned == ["zorblax"]
+    assert "zorblax" in result.message
+    assert [w.word for w in result.words] == ["go", "forward", "ten", "meters"]
+    # The spoken words keep the times they have without the stray word.
+    for got, want in zip(result.words, reference.words, strict=True):
+        assert abs(got.start - want.start) <= 0.03 and abs(got.end - want.end) <= 0.03
+
+
+def test_words_left_out_for_different_reasons_are_listed_in_transcript_order(audio_by_file):
+    audio = audio_by_file["cmusphinx_goforward.wav"]
+    result = align(audio, "go zorblax forward \u043c\u0438\u0440 ten meters")
+    _check_timing(result, audio.duration)
+    assert result.unaligned == ["zorblax", "\u043c\u0438\u0440"]
+    assert "no known or guessable pronunciation: \u043c\u0438\u0440" in result.message
+    assert "not found in the audio: zorblax" in result.message
+
+
+def test_a_spoken_word_missing_from_the_dictionary_is_aligned_with_a_guessed_pronunciation(audio_by_file):
+    row = next(r for r in CLIPS if "dashwood" in r["transcript"])
+    audio = audio_by_file[row["file"]]
+    reference = align(audio, row["transcript"])
+    respelled = row["transcript"].replace("dashwood", "dashwud").replace("prudently", "proodentlee")
+    result = align(audio, respelled)
+    _check_timing(result, audio.duration)
+    assert set(result.guessed) == {"dashwud", "proodentlee"}
+    assert "guessed" in result.message and result.unaligned == []
+    assert len(result.words) == len(reference.words)
+    for got, want in zip(result.words, reference.words, strict=True):
+        assert abs(got.start - want.start) <= 0.05, (got, want)
+
+
+def test_text_that_does_not_match_the_audio_fails_softly(audio_by_file):
+    for row in CLIPS[:3]:
+        audio = audio_by_file[row["file"]]
+        result = align(audio, "the quick brown fox jumps over the lazy dog")
+        assert not result.ok
+        assert result.words == [] and result.phones == []
+        assert "does not match the audio" in result.message
+
+
+def test_speech_played_backwards_does_not_align(audio_by_file):
+    row = CLIPS[0]
+    reversed_audio = audio_from_array(audio_by_file[row["file"]].samples[::-1].copy(), 16000)
+    result = align(reversed_audio, row["transcript"])
+    assert not result.ok and "does not match" in result.message
+
+
+def test_silence_and_noise_fail_softly():
+    silent = align(audio_from_array(np.zeros(32000, np.float32), 16000), "go forward ten meters")
+    assert not silent.ok and "silent" in silent.message
+    noise = np.random.default_rng(0).normal(0.0, 0.05, 32000).astype(np.float32)
+    for text in ("go forward ten meters", "you"):
+        result = align(audio_from_array(noise, 16000), text)
+        assert not result.ok and "does not match the audio" in result.message
+
+
+def test_audio_too_short_for_the_transcript_fails_softly():
+    short = audio_from_array(np.random.default_rng(1).normal(0, 0.1, 1600).astype(np.float32), 16000)
+    result = align(short, "and mister john dashwood had then leisure to consider")
+    assert not result.ok and "too short" in result.message
+
+
+def test_words_with_no_pronunciation_are_reported():
+    audio = audio_from_array(np.random.default_rng(2).normal(0, 0.1, 16000).astype(np.float32), 16000)
+    result = align(audio, "\u043f\u0440\u0438\u0432\u0435\u0442 \u043c\u0438\u0440")
+    assert not result.ok
+    assert result.unaligned == ["\u043f\u0440\u0438\u0432\u0435\u0442", "\u043c\u0438\u0440"]
+    assert "no known or guessable pronunciation" in result.message
+
+
+def test_invalid_transcripts_raise_typed_errors(audio_by_file):
+    audio = audio_by_file[CLIPS[0]["file"]]
+    with pytest.raises(InvalidTextError, match="over the limit"):
+        align(audio, "word " * 2000)
+    with pytest.raises(InvalidTextError, match="no letters or digits"):
+        align(audio, "\x00\x01")
+
+
+def test_written_numbers_align_as_spoken(audio_by_file):
+    row = next(r for r in CLIPS if r["file"] == "cmusphinx_goforward.wav")
+    result = align(audio_by_file[row["file"]], "Go forward 10 meters.")
+    _check_timing(result, audio_by_file[row["file"]].duration)
+    assert [w.word for w in result.words] == ["go", "forward", "ten", "meters"]
+
+
+def test_audio_at_another_sample_rate_aligns_to_the_same_times(audio_by_file):
+    row = next(r for r in CLIPS if r["file"] == "cmusphinx_cards_005.wav")
+    audio = audio_by_file[row["file"]]
+    at_22k = Audio(librosa.resample(audio.samples, orig_sr=16000, target_sr=22050).astype(np.float32), 22050)
+    a, b = align(audio, row["transcript"]), align(at_22k, row["transcript"])
+    _check_timing(b, at_22k.duration)
+    assert max(abs(x.start - y.start) for x, y in zip(a.words, b.words, strict=True)) <= 0.03
+
+
+def test_each_thread_gets_its_own_decoder_and_the_same_answer(audio_by_file):
+    rows = CLIPS[:4]
+    serial = [align(audio_by_file[r["file"]], r["transcript"]).words for r in rows]
+    results: dict[int, list[Word]] = {}
+    errors: list[BaseException] = []
+
+    def work(k: int) -> None:
+        try:
+            results[k] = align(audio_by_file[rows[k]["file"]], rows[k]["transcript"]).words
+        except BaseException as exc:  # noqa: BLE001 - reported to the main thread below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(len(rows))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    assert [results[k] for k in range(len(rows))] == serial
+
+
+# ---------------------------------------------------------------- phones inside caller-supplied word times
+
+
+def test_phones_for_words_respects_the_callers_times(audio_by_file):
+    row = next(r for r in CLIPS if r["file"] == "librivox_sense_sensibility_0880.wav")
+    audio = audio_by_file[row["file"]]
+    aligned = align(audio, row["transcript"])
+    # A caller whose times are off by 40 ms and stretched: phones must still sit inside the caller's words.
+    words = [
+        Word(w.word.upper() + ",", round(w.start * 1.02 + 0.04, 3), round(w.end * 1.02 + 0.04, 3))
+        for w in aligned.words
+    ]
+    phones = phones_for_words(audio, words)
+    assert {p.word_index for p in phones} == set(range(len(words)))
+    for p in phones:
+        w = words[p.word_index]
+        assert w.start <= p.start < p.end <= w.end, (p, w)
+    # Each word gets the phones the aligner found for it, in the same order.
+    for k in range(len(words)):
+        assert [p.phone for p in phones if p.word_index == k] == [p.phone for p in aligned.phones if p.word_index == k]
+
+
+def test_phones_for_words_with_the_aligners_own_times_reproduces_its_phones(audio_by_file):
+    row = next(r for r in CLIPS if r["file"] == "cmusphinx_goforward.wav")
+    audio = audio_by_file[row["file"]]
+    aligned = align(audio, row["transcript"])
+    phones = phones_for_words(audio, aligned.words)
+    assert len(phones) == len(aligned.phones)
+    for got, want in zip(phones, aligned.phones, strict=True):
+        assert got.phone == want.phone and got.word_index == want.word_index
+        assert abs(got.start - want.start) <= 1e-3 and abs(got.end - want.end) <= 1e-3
+
+
+def test_phones_for_words_falls_back_to_dictionary_phones_when_alignment_fails():
+    noise = audio_from_array(np.random.default_rng(3).normal(0, 0.05, 32000).astype(np.float32), 16000)
+    words = [Word("hello", 0.1, 0.5), Word("42", 0.6, 1.2), Word("zorblax", 1.3, 1.8), Word("!!", 1.85, 1.9)]
+    phones = phones_for_words(noise, words)
+    by_word = {k: [p for p in phones if p.word_index == k] for k in range(len(words))}
+    assert [p.phone for p in by_word[0]] == ["HH", "AH", "L", "OW"]
+    assert [p.phone for p in by_word[1]][:4] == ["F", "AO", "R", "T"]  # "forty two"
+    assert len(by_word[2]) >= 5 and by_word[3] == []
+    for k, ps in by_word.items():
+        if ps:  # the phones tile the caller's word exactly, vowels longer than consonants
+            assert ps[0].start == pytest.approx(words[k].start) and ps[-1].end == pytest.approx(words[k].end)
+            assert all(a.end == pytest.approx(b.start) for a, b in pairwise(ps))
+    hello = by_word[0]
+    assert hello[1].end - hello[1].start > hello[0].end - hello[0].start
+
+
+# ---------------------------------------------------------------- pronunciation guesses
+
+
+def test_guessed_pronunciations():
+    lookup = {"moon": ["M", "UW", "N"], "base": ["B", "EY", "S"], "bob": ["B", "AA", "B"]}.get
+    assert guess_pronunciation("moonbase", lookup) == ["M", "UW", "N", "B", "EY", "S"]
+    assert guess_pronunciation("bob's", lookup) == ["B", "AA", "B", "Z"]
+    assert guess_pronunciation("bob'll", lookup) == ["B", "AA", "B", "L"]
+    zorblax = guess_pronunciation("zorblax", lookup)
+    assert zorblax is not None and zorblax[0] == "Z" and zorblax[-2:] == ["K", "S"]
+    assert guess_pronunciation("zorblax's", lookup) == [*zorblax, "IH", "Z"]
+    assert guess_pronunciation("make") == ["M", "EY", "K"]
+    assert guess_pronunciation("knight") == ["N", "AY", "T"]
+    assert guess_pronunciation("\u043c\u0438\u0440") is None
+    assert guess_pronunciation("'") is None
+
+
+def test_results_do_not_depend_on_what_was_aligned_before(audio_by_file):
+    first, other = CLIPS[1], CLIPS[0]
+    before = align(audio_by_file[first["file"]], first["transcript"])
+    align(audio_by_file[other["file"]], other["transcript"])
+    after = align(audio_by_file[first["file"]], first["transcript"])
+    assert after.words == before.words and after.phones == before.phones
+
+
+def test_the_guessed_word_dictionary_stays_bounded(audio_by_file, monkeypatch):
+    from speechmesh import alignment
+
+    monkeypatch.setattr(alignment, "_MAX_ADDED_WORDS", 4)
+    row = next(r for r in CLIPS if "dashwood" in r["transcript"])
+    first = align(audio_by_file[row["file"]], row["transcript"].replace("dashwood", "dashwud"))
+    second = align(audio_by_file["cmusphinx_goforward.wav"], "go forwurd ten meters")
+    assert first.ok and first.guessed == ["dashwud"]
+    assert second.ok and second.guessed == ["forwurd"]
+    assert len(alignment._decoders().added) <= 4
