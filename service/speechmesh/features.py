@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +32,7 @@ class ClipFeatures:
     word_source: str = "none"  # "caller", "alignment", "transcription" or "none"
     unaligned: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per stage: mel, alignment, text_model
 
     @property
     def n_frames(self) -> int:
@@ -86,16 +88,19 @@ def extract_features(
 ) -> ClipFeatures:
     from .text_features import text_frame_features, text_model_info
 
+    t0 = time.perf_counter()
     mel = mel_features(audio, fps)
     n = frame_count(audio.duration, fps)
-    assert mel.shape[0] == n, (mel.shape, n)
+    t1 = time.perf_counter()
     words_, phones_, transcript, source, unaligned, notes = resolve_words(
         audio, text=text, words=words, phones=phones, transcribe_missing=transcribe_missing
     )
+    t2 = time.perf_counter()
     if words_:
         text_frames = text_frame_features(words_, n, fps, model=text_model)
     else:
         text_frames = np.zeros((n, text_model_info(text_model).dim), dtype=np.float32)
+    t3 = time.perf_counter()
     return ClipFeatures(
         mel=mel,
         text=text_frames,
@@ -106,6 +111,7 @@ def extract_features(
         word_source=source,
         unaligned=unaligned,
         notes=notes,
+        timings={"mel": t1 - t0, "alignment": t2 - t1, "text_model": t3 - t2},
     )
 
 

@@ -1,0 +1,248 @@
+"""The one pipeline that the CLI, REST and gRPC all call: request → features → backend → Animation.
+
+It comes in three stages so that a batching pool can run the CPU-heavy front end of many requests in
+parallel, the model on a batch of them at once, and the cheap finishing step per request:
+
+    prepared = pipeline.prepare(request)          # decode, mel, alignment or recognition, word vectors
+    outputs = pipeline.infer([prepared, ...])     # one padded batch through the network (model backend)
+    result = pipeline.finish(prepared, output)    # clip, blinks, the Animation on its template
+
+``pipeline.run(request)`` does all three for one request.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, fields, replace
+from functools import cached_property
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from .animation import Animation
+from .audio import DEFAULT_MAX_SECONDS, Audio, decode_audio
+from .errors import ModelDirError, SpeechmeshError, UnknownStyleError
+from .face.template import Template
+from .features import ClipFeatures, extract_features
+from .styles import StyleSpec, style_vector
+from .text import validate_transcript
+from .words import Word, parse_words, words_to_json
+
+Backend = Literal["model", "procedural"]
+BACKENDS: tuple[str, ...] = ("model", "procedural")
+DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "models" / "default"
+
+
+class UnknownBackendError(SpeechmeshError):
+    kind = "unknown-backend"
+
+
+@dataclass
+class AnimateRequest:
+    """What a caller sends: audio, and a transcript or word timestamps (or neither)."""
+
+    audio: bytes | Audio
+    text: str | None = None
+    words: str | Sequence[dict] | Sequence[Word] | None = None  # JSON text, dicts, or Words
+    style: StyleSpec = None
+    backend: Backend = "model"
+    transcribe: bool = True  # recognise speech when there is no transcript; False: audio-only
+    blinks: bool = False  # add seeded, natural blinks (not predicted from speech)
+    seed: int = 0
+
+
+@dataclass
+class Prepared:
+    request: AnimateRequest
+    audio: Audio
+    features: ClipFeatures
+    style: np.ndarray | str | None  # model: style vector; procedural: teacher style (name or mix)
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class PipelineSettings:
+    model_dir: Path | None = None  # None: the bundled default model
+    engine: Literal["onnx", "torch"] = "onnx"
+    threads: int = 1
+    fps: float = 25.0  # frame rate of the procedural backend when no model is loaded
+    max_audio_seconds: float = DEFAULT_MAX_SECONDS
+    default_backend: Backend = "model"
+
+
+class Pipeline:
+    """Holds the loaded model (if any) and the face template; safe to share between threads."""
+
+    def __init__(self, settings: PipelineSettings | None = None) -> None:
+        self.settings = settings or PipelineSettings()
+        self._lock = threading.Lock()
+
+    # --- what is loaded ------------------------------------------------------------------------------------
+
+    @cached_property
+    def predictor(self):
+        from .inference import Predictor
+
+        model_dir = self.settings.model_dir or DEFAULT_MODEL_DIR
+        if not (Path(model_dir) / "model.json").is_file():
+            raise ModelDirError(
+                f"no model in {model_dir}; train one with `speechmesh train` or use backend 'procedural'."
+            )
+        return Predictor(model_dir, engine=self.settings.engine, threads=self.settings.threads)
+
+    @property
+    def has_model(self) -> bool:
+        try:
+            self.predictor  # noqa: B018 - loads on first use
+        except ModelDirError:
+            return False
+        return True
+
+    @cached_property
+    def template(self) -> Template:
+        from .face.default import default_template
+
+        return default_template()
+
+    @property
+    def fps(self) -> float:
+        return self.predictor.card.fps if self.has_model else self.settings.fps
+
+    def styles(self, backend: Backend = "model") -> list[str]:
+        if backend == "model":
+            return list(self.predictor.card.styles)
+        from .teacher.styles import TEACHER_STYLES
+
+        return list(TEACHER_STYLES)
+
+    # --- the three stages ----------------------------------------------------------------------------------
+
+    def prepare(self, request: AnimateRequest) -> Prepared:
+        """Validate the request and compute its features (CPU-heavy; run in parallel across requests)."""
+        backend = request.backend or self.settings.default_backend
+        if backend not in BACKENDS:
+            raise UnknownBackendError(f"unknown backend {backend!r}; choose one of: {', '.join(BACKENDS)}.")
+        t0 = time.perf_counter()
+        audio = (
+            request.audio
+            if isinstance(request.audio, Audio)
+            else decode_audio(request.audio, max_seconds=self.settings.max_audio_seconds)
+        )
+        decode_s = time.perf_counter() - t0
+        text = validate_transcript(request.text) if request.text else None
+        words = self._words(request.words, audio.duration)
+        if backend == "model":
+            card = self.predictor.card
+            style = style_vector(card.styles, request.style)
+            fps, text_model = card.fps, card.text_model
+        else:
+            style = self._teacher_style(request.style)
+            fps, text_model = self.fps, None
+        features = extract_features(
+            audio,
+            fps=fps,
+            text=text,
+            words=words,
+            text_model=text_model,
+            transcribe_missing=request.transcribe,
+        )
+        request = replace(request, backend=backend)
+        return Prepared(request, audio, features, style, {"decode": decode_s, **features.timings})
+
+    def infer(self, batch: Sequence[Prepared]) -> list[np.ndarray]:
+        """Backend outputs (T × D) for prepared requests; model requests run as one padded batch."""
+        outputs: list[np.ndarray | None] = [None] * len(batch)
+        model_idx = [i for i, p in enumerate(batch) if p.request.backend == "model"]
+        if model_idx:
+            t0 = time.perf_counter()
+            results = self.predictor.predict_many([(batch[i].features, batch[i].style) for i in model_idx])
+            seconds = time.perf_counter() - t0
+            for i, out in zip(model_idx, results, strict=True):
+                outputs[i] = out
+                batch[i].timings["model"] = seconds
+                batch[i].timings["batch_size"] = len(model_idx)
+        for i, p in enumerate(batch):
+            if p.request.backend == "procedural":
+                from .teacher.rig import teacher_weights
+
+                t0 = time.perf_counter()
+                outputs[i] = teacher_weights(p.audio, p.features.words, p.features.phones, self.fps, p.style)
+                p.timings["procedural"] = time.perf_counter() - t0
+        return outputs  # type: ignore[return-value]
+
+    def finish(self, prepared: Prepared, output: np.ndarray) -> Animation:
+        features = prepared.features
+        request = prepared.request
+        if request.backend == "model":
+            card = self.predictor.card
+            model_id, fps, space, names = card.id, card.fps, card.output_space, list(card.basis_names)
+        else:
+            from .face.arkit import ARKIT_BLENDSHAPES
+
+            model_id, fps, space, names = "procedural", self.fps, "weights", list(ARKIT_BLENDSHAPES)
+        weights = offsets = None
+        if space == "weights":
+            weights = np.clip(output, 0.0, 1.0).astype(np.float32)
+            if request.blinks:
+                from .teacher.blinks import add_blinks
+
+                weights = add_blinks(weights, names, fps, seed=request.seed)
+        else:
+            offsets = output.reshape(output.shape[0], -1, 3).astype(np.float32)
+        metadata = {
+            "backend": request.backend,
+            "transcript": features.transcript,
+            "word_source": features.word_source,
+            "text_used": features.text_present,
+            "unaligned_words": features.unaligned,
+            "notes": features.notes,
+            "words": words_to_json(features.words),
+            "timings": prepared.timings,
+        }
+        return Animation(
+            fps=fps,
+            duration=prepared.audio.duration,
+            template=self.template,
+            weights=weights,
+            weight_names=names if weights is not None else [],
+            offsets_=offsets,
+            words=features.words,
+            model_id=model_id,
+            metadata=metadata,
+        )
+
+    def run(self, request: AnimateRequest) -> Animation:
+        prepared = self.prepare(request)
+        return self.finish(prepared, self.infer([prepared])[0])
+
+    # --- helpers -------------------------------------------------------------------------------------------
+
+    @staticmethod
+    def _words(words: str | Sequence | None, duration: float) -> list[Word] | None:
+        if words is None or (isinstance(words, str) and not words.strip()):
+            return None
+        if isinstance(words, Sequence) and not isinstance(words, str) and words and isinstance(words[0], Word):
+            words = [w.__dict__ for w in words]  # type: ignore[union-attr]
+        return parse_words(words, duration)  # type: ignore[arg-type]
+
+    @staticmethod
+    def _teacher_style(spec: StyleSpec):
+        """A teacher style: a name, or a convex mix whose numeric parameters are blended."""
+        from .teacher.styles import TEACHER_STYLES
+
+        names = list(TEACHER_STYLES)
+        if spec is None or (isinstance(spec, str) and not spec.strip()):
+            return TEACHER_STYLES["neutral"] if "neutral" in TEACHER_STYLES else TEACHER_STYLES[names[0]]
+        mix = style_vector(names, spec)
+        base = TEACHER_STYLES[names[int(np.argmax(mix))]]
+        blended = {}
+        for f in fields(base):
+            values = [getattr(TEACHER_STYLES[n], f.name) for n in names]
+            if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+                blended[f.name] = float(np.dot(mix, values))
+        if not blended:
+            raise UnknownStyleError("teacher styles cannot be mixed")
+        return replace(base, **blended)
