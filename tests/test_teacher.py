@@ -69,9 +69,10 @@ def head() -> Template:
     """The default head when it is available, else a two-landmark stand-in with ARKit's lip conventions."""
     try:
         from speechmesh.face.default import default_template
-    except ImportError:
+
+        return default_template()
+    except (ImportError, TemplateError):
         return _proxy_template()
-    return default_template()
 
 
 # ---------------------------------------------------------------- output contract

@@ -39,9 +39,10 @@ def lip_gap(weights: np.ndarray, template: Template, names: Sequence[str] = ARKI
     """Opening between the ``upper_lip_mid`` and ``lower_lip_mid`` landmarks per frame, (T,), in mesh units.
 
     The weights (T × len(names)) are applied through the template's basis (matched by name; names the
-    template lacks are ignored). The gap is the landmarks' separation along the template's up axis, floored
-    at 0: lips pressed together, or rolled past each other, are closed, where a plain distance would call
-    them open again.
+    template lacks are ignored). The gap is the landmarks' separation along the template's up axis minus
+    their separation on the neutral face (whose lips touch, so a mesh whose two landmark vertices sit a
+    little apart still reads 0 at rest), floored at 0: lips pressed together, or rolled past each other,
+    are closed, where a plain distance would call them open again.
     """
     w = np.asarray(weights, dtype=np.float64)
     if w.ndim != 2 or w.shape[1] != len(names):
@@ -64,9 +65,8 @@ def lip_gap(weights: np.ndarray, template: Template, names: Sequence[str] = ARKI
     cols, shapes = (list(x) for x in zip(*pairs, strict=True))
     # Only the two landmark vertices matter: (K, 2) displacement along the up axis.
     basis = template.basis[shapes][:, [upper, lower], axis].astype(np.float64)
-    rest = template.vertices[[upper, lower], axis].astype(np.float64)
-    pos = rest[None, :] + w[:, cols] @ basis
-    return np.maximum(pos[:, 0] - pos[:, 1], 0.0)
+    moved = w[:, cols] @ basis  # (T, 2) displacement of the upper and lower landmark from the neutral
+    return np.maximum(moved[:, 0] - moved[:, 1], 0.0)
 
 
 def speaking_mask(words: Sequence[Word], n_frames: int, fps: float) -> np.ndarray:

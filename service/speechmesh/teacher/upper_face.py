@@ -43,6 +43,8 @@ EMPHASIS_ATTACK, EMPHASIS_DECAY = 0.15, 0.35
 # are merged into the stronger one (brows do not flick at syllable rate).
 EMPHASIS_THRESHOLD = 0.6
 EMPHASIS_MIN_SPACING_S = 0.35
+# A pause this long between words ends an intonational phrase.
+PHRASE_PAUSE_S = 0.25
 
 FUNCTION_WORDS: frozenset[str] = frozenset(
     """a an the and or but if of to in on at by for with from as is am are was were be been being it its this
@@ -195,12 +197,28 @@ def word_prominence(
     return score, peak_time
 
 
-def emphasis_events(score: np.ndarray, peak_time: np.ndarray) -> list[tuple[float, float]]:
-    """(time, amplitude) of emphasised words, strongest first kept when two are closer than the minimum spacing."""
+def phrase_ids(words: Sequence[Word], min_pause: float = PHRASE_PAUSE_S) -> np.ndarray:
+    """Index of the intonational phrase of each word: a new phrase starts after a pause of ``min_pause``."""
+    ids = np.zeros(len(words), dtype=np.int64)
+    for i in range(1, len(words)):
+        ids[i] = ids[i - 1] + (words[i].start - words[i - 1].end >= min_pause)
+    return ids
+
+
+def emphasis_events(
+    score: np.ndarray, peak_time: np.ndarray, phrases: np.ndarray | None = None
+) -> list[tuple[float, float]]:
+    """(time, amplitude) of emphasised words, the stronger kept when two are closer than the minimum spacing.
+
+    Words above EMPHASIS_THRESHOLD are emphasised, and so is the most prominent word of every phrase (each
+    intonational phrase carries a nuclear accent, however flat the clip is overall).
+    """
+    phrases = np.zeros(len(score), dtype=np.int64) if phrases is None else phrases
+    nuclear = {int(max(np.flatnonzero(phrases == ph), key=lambda i: score[i])) for ph in np.unique(phrases)}
     chosen: list[tuple[float, float]] = []
     for i in np.argsort(-score, kind="stable"):
-        if not score[i] > EMPHASIS_THRESHOLD:
-            break
+        if not np.isfinite(score[i]) or not (score[i] > EMPHASIS_THRESHOLD or i in nuclear):
+            continue
         t = float(peak_time[i])
         if all(abs(t - c) >= EMPHASIS_MIN_SPACING_S for c, _ in chosen):
             chosen.append((t, float(np.clip(0.5 + 0.25 * (score[i] - EMPHASIS_THRESHOLD), 0.5, 1.0))))
@@ -251,7 +269,8 @@ def affect_tracks(
     if words:
         score, peak_time = word_prominence(words, phones, times, level_db, pitch)
         events = [
-            a * envelope(times, t, t, EMPHASIS_ATTACK, EMPHASIS_DECAY) for t, a in emphasis_events(score, peak_time)
+            a * envelope(times, t, t, EMPHASIS_ATTACK, EMPHASIS_DECAY)
+            for t, a in emphasis_events(score, peak_time, phrase_ids(words))
         ]
         emphasis = _union(events, n)
     rise = np.clip(np.nan_to_num(pitch, nan=0.0) / 6.0, 0.0, 1.0)
