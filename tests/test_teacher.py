@@ -211,6 +211,20 @@ def test_rounded_vowels_pucker_or_funnel_above_their_neighbours(clips):
     assert np.mean(wins) >= 0.8
 
 
+def test_neighbouring_phones_blend(clips):
+    # Anticipatory rounding: the S of "soup" is already rounded, the S of "seep" spread; both keep the teeth close.
+    _, audio, _, _ = clips[0]
+    fps = 100.0
+    soup = teacher_weights(audio, [], [Phone("S", 0.30, 0.45), Phone("UW", 0.45, 0.70), Phone("P", 0.70, 0.80)], fps)
+    seep = teacher_weights(audio, [], [Phone("S", 0.30, 0.45), Phone("IY", 0.45, 0.70), Phone("P", 0.70, 0.80)], fps)
+    s_centre = int(0.375 * fps)
+    assert soup[s_centre, IDX["mouthPucker"]] > seep[s_centre, IDX["mouthPucker"]] + 0.1
+    assert seep[s_centre, IDX["mouthStretchLeft"]] > soup[s_centre, IDX["mouthStretchLeft"]]
+    assert soup[int(0.6 * fps), IDX["mouthPucker"]] > 0.4
+    # no step anywhere: the blend is continuous between phones
+    assert np.abs(np.diff(soup[:, MOUTH], axis=0)).max() < 0.12
+
+
 def test_audio_without_phones_still_follows_loudness(clips, head):
     _, audio, words, _ = clips[0]
     w = teacher_weights(audio, words, [], 25.0)

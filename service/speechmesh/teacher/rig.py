@@ -19,6 +19,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from scipy.ndimage import gaussian_filter1d
 
 from ..audio import TARGET_RMS, Audio, frame_count, loudness_envelope
 from ..errors import InvalidWordsError
@@ -33,6 +34,8 @@ from .upper_face import affect_tracks, upper_face_weights
 VOWEL_PEAK_RATIO = 1.4
 LOUDNESS_FLOOR = 0.3
 LOUDNESS_CAP = 1.15
+# The RMS envelope flickers from pitch period to period; the jaw is slower than that.
+LOUDNESS_SMOOTH_S = 0.02
 # Without phones, stretches at least this loud (dB re active speech level) and this long are taken as speech.
 FALLBACK_SPEECH_DB = -15.0
 FALLBACK_MIN_S = 0.06
@@ -91,7 +94,7 @@ def _lower(out: np.ndarray, phones: list[Phone], duration: float, fps: float, st
            envelope: np.ndarray) -> None:  # fmt: skip
     lf = lower_face(phones, duration, fps, st.coarticulation)
     ch = lf.channels
-    gain = loudness_gain(envelope)
+    gain = gaussian_filter1d(loudness_gain(envelope), sigma=LOUDNESS_SMOOTH_S * fps, mode="nearest")
     shut = lf.closure
     art, tension = st.articulation, st.lip_tension
     jaw = np.clip(ch["jaw"] * st.jaw_range * gain, 0.0, 1.0)
