@@ -4,8 +4,8 @@
     .venv/bin/python benchmarks/teacher_metrics.py --corpus 40 --fps 60 --style lively
 
 Clips are aligned with their manifest transcripts (pocketsphinx); ``--corpus N`` adds the first N clips of
-../shared/corpus whose transcripts are ground truth (LibriSpeech test-other and LJ Speech: never used to tune the
-teacher). The lip gap is measured on the default head (``speechmesh.face.default``). The real-time factor is the
+../shared/corpus's held-out speakers (``corpus.real``'s "val_real" rule: speakers of LibriSpeech test-other clips
+with ground-truth transcripts). The lip gap is measured on the default head (``speechmesh.face.default``). The real-time factor is the
 teacher's own time over the audio's duration (alignment excluded; reported separately), after one warm-up call.
 """
 
@@ -22,6 +22,8 @@ import numpy as np
 
 from speechmesh.alignment import align
 from speechmesh.audio import decode_audio, loudness_envelope
+from speechmesh.corpus.real import is_test_other_ground_truth
+from speechmesh.face.template import Template
 from speechmesh.lipsync_metrics import clip_metrics
 from speechmesh.teacher import teacher_weights
 
@@ -31,14 +33,16 @@ METRICS = ("bilabial_closure", "pause_closure", "opening_correlation", "upper_fa
 
 
 def clips(speech_dir: Path, corpus_dir: Path, corpus_n: int) -> list[tuple[str, Path, str]]:
-    """(name, path, transcript) of the speech clips, then of up to ``corpus_n`` ground-truth corpus clips."""
+    """(name, path, transcript) of the speech clips, then of up to ``corpus_n`` held-out corpus clips."""
     out = []
     with open(speech_dir / "manifest.tsv", newline="") as f:
         for row in csv.DictReader(f, delimiter="\t"):
             out.append((row["file"], speech_dir / row["file"], row["transcript"]))
     if corpus_n > 0:
         with open(corpus_dir / "manifest.tsv", newline="") as f:
-            rows = [r for r in csv.DictReader(f, delimiter="\t") if r["transcript_source"] == "ground_truth"]
+            rows = list(csv.DictReader(f, delimiter="\t"))
+        held = {r["speaker"] for r in rows if is_test_other_ground_truth(r)}  # the real corpus's "val_real" speakers
+        rows = [r for r in rows if r["speaker"] in held]
         for row in rows[:corpus_n]:
             out.append((row["file"], corpus_dir / row["file"], row["transcript"]))
     return out
@@ -48,15 +52,21 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--speech", type=Path, default=SHARED / "speech")
     p.add_argument("--corpus-dir", type=Path, default=SHARED / "corpus")
-    p.add_argument("--corpus", type=int, default=0, help="also evaluate this many ground-truth corpus clips")
+    p.add_argument("--corpus", type=int, default=0, help="also evaluate this many held-out corpus clips")
     p.add_argument("--fps", type=float, default=25.0)
     p.add_argument("--style", default="neutral")
     p.add_argument("--per-clip", action="store_true", help="include every clip's metrics")
+    p.add_argument(
+        "--template", type=Path, help="a template .npz to measure the lip gap on (default: the default head)"
+    )
     args = p.parse_args(argv)
 
-    from speechmesh.face.default import default_template
+    if args.template is not None:
+        template = Template.load(args.template)
+    else:
+        from speechmesh.face.default import default_template
 
-    template = default_template()
+        template = default_template()
     per_clip, teacher_s, align_s, audio_s, skipped = {}, 0.0, 0.0, 0.0, []
     warmed = False
     for name, path, transcript in clips(args.speech, args.corpus_dir, args.corpus):
