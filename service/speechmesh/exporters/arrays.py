@@ -42,12 +42,13 @@ def _single(animation: Animation, content: str, fmt: str) -> tuple[str, np.ndarr
     return name, array
 
 
-def encode_npz(animation: Animation, content: str = "all", compress_level: int = 1) -> Encoded:
+def encode_npz(animation: Animation, content: str = "all", compress_level: int | None = None) -> Encoded:
     """One zip of .npy members: the content's arrays plus fps, template, landmarks, names, words and model id.
 
     Strings are stored as numpy unicode arrays (JSON where the value is a mapping or a list of records), so
-    ``np.load`` reads every member without ``allow_pickle``. Level-1 deflate: most of the size win of full
-    compression (static vertices are runs of zeros) at a fraction of its time.
+    ``np.load`` reads every member without ``allow_pickle``. Members are stored uncompressed by default: float
+    vertex data barely deflates (about 30% smaller at level 1) and deflating a 10 s clip costs several times the
+    whole request; pass ``compress_level`` (1-9) to deflate anyway.
     """
     arrays: dict[str, np.ndarray] = dict(content_arrays(animation, content, "npz"))
     tpl = animation.template
@@ -64,9 +65,11 @@ def encode_npz(animation: Animation, content: str = "all", compress_level: int =
         model=np.asarray(animation.model_id),
     )
     buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=compress_level) as zf:
+    mode = zipfile.ZIP_STORED if compress_level is None else zipfile.ZIP_DEFLATED
+    with zipfile.ZipFile(buf, "w", compression=mode, compresslevel=compress_level) as zf:
         for name, array in arrays.items():
-            zf.writestr(f"{name}.npy", _npy_bytes(array))
+            with zf.open(f"{name}.npy", "w", force_zip64=array.nbytes > 2**31) as member:
+                np.lib.format.write_array(member, np.asarray(array, order="C"), allow_pickle=False)
     meta = base_metadata(animation)
     meta.update(content=content, arrays={k: list(v.shape) for k, v in arrays.items() if k in CONTENT_KEYS})
     if names:

@@ -30,11 +30,12 @@ def _pad(data: bytes, fill: bytes) -> bytes:
 def write_glb(doc: dict[str, Any], binary: bytes | None) -> bytes:
     """Serialise a glTF document and its BIN chunk (buffers[0] without a uri) into one .glb."""
     js = _pad(json.dumps(doc, separators=(",", ":"), allow_nan=False).encode(), b" ")
-    chunks = struct.pack("<II", len(js), JSON_CHUNK) + js
+    parts = [b"", struct.pack("<II", len(js), JSON_CHUNK), js]
     if binary is not None:
-        b = _pad(binary, b"\0")
-        chunks += struct.pack("<II", len(b), BIN_CHUNK) + b
-    return struct.pack("<III", MAGIC, 2, 12 + len(chunks)) + chunks
+        pad = -len(binary) % 4
+        parts += [struct.pack("<II", len(binary) + pad, BIN_CHUNK), binary, b"\0" * pad]
+    parts[0] = struct.pack("<III", MAGIC, 2, 12 + sum(len(p) for p in parts))
+    return b"".join(parts)  # one copy of the (possibly large) binary
 
 
 def read_glb(data: bytes) -> tuple[dict[str, Any], bytes | None]:
@@ -135,6 +136,11 @@ class BufferBuilder:
 
 def _minmax(a: np.ndarray) -> dict[str, list]:
     """Exact per-component bounds, as the validator recomputes them from the stored values."""
-    a2 = a.reshape(a.shape[0], -1)
+    cols = np.ascontiguousarray(a.reshape(a.shape[0], -1).T)  # reducing along contiguous rows is ~10× faster
     cast = float if a.dtype.kind == "f" else int
-    return {"min": [cast(v) for v in a2.min(axis=0)], "max": [cast(v) for v in a2.max(axis=0)]}
+    return {"min": [cast(v) for v in cols.min(axis=1)], "max": [cast(v) for v in cols.max(axis=1)]}
+
+
+def moving_rows(target: np.ndarray) -> np.ndarray:
+    """Indices of the rows (vertices) of an N × 3 array that are not all zero."""
+    return np.flatnonzero((target[:, 0] != 0) | (target[:, 1] != 0) | (target[:, 2] != 0))

@@ -16,6 +16,7 @@ flipped (templates use OpenGL/USD's bottom-left origin, glTF a top-left one).
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -34,7 +35,7 @@ from .base import (
     require_weights,
     weight_names,
 )
-from .glb import ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER, BufferBuilder, write_glb
+from .glb import ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER, BufferBuilder, moving_rows, write_glb
 
 PCA_TOLERANCE = 1e-3
 PCA_MAX_COMPONENTS = 64
@@ -65,14 +66,25 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return n.astype(np.float32)
 
 
+def _one_blas_thread():
+    """One BLAS thread for the SVD: two threads gain at most 2× here, but on a busy server (model inference,
+    other requests) oversubscribed OpenBLAS threads spin and make it 10× slower."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # optional: without it BLAS keeps its own setting
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def pca_morphs(
     offsets: np.ndarray, tolerance: float = PCA_TOLERANCE, max_components: int = PCA_MAX_COMPONENTS
 ) -> MorphSet:
     """The smallest rank-K basis of the sequence's offsets (uncentred SVD, so the rest pose stays the template)."""
     t = offsets.shape[0]
     x = offsets.reshape(t, -1).astype(np.float64)
-    gram = x @ x.T  # T × T: cheap for clip lengths, where T ≪ 3V
-    lam, u = np.linalg.eigh(gram)
+    with _one_blas_thread():
+        gram = x @ x.T  # T × T: cheap for clip lengths, where T ≪ 3V
+        lam, u = np.linalg.eigh(gram)
     lam, u = np.clip(lam[::-1], 0.0, None), u[:, ::-1]
     total = float(lam.sum())
     cap = max(1, min(max_components, t))
@@ -85,7 +97,8 @@ def pca_morphs(
         k = int(reach[0]) + 1 if reach.size else cap
     s = np.sqrt(lam[:k])
     safe = np.where(s > 0, s, 1.0)
-    comps = (u[:, :k].T @ x) / safe[:, None]  # unit rows (right singular vectors)
+    with _one_blas_thread():
+        comps = (u[:, :k].T @ x) / safe[:, None]  # unit rows (right singular vectors)
     coeffs = u[:, :k] * s  # T × K
     lo = coeffs.min(axis=0)
     span = coeffs.max(axis=0) - lo
@@ -156,7 +169,7 @@ def _mesh_primitive(builder: BufferBuilder, tpl: Template, morphs: MorphSet) -> 
 
 def morph_accessor(builder: BufferBuilder, target: np.ndarray) -> int:
     """Sparse (moving vertices only) when that is smaller than the dense array, which it is for most shapes."""
-    rows = np.flatnonzero(np.any(target != 0, axis=1))
+    rows = moving_rows(target)
     n = target.shape[0]
     idx_bytes = 2 if n <= 0xFFFF else 4
     if rows.size == 0:  # an accessor without a bufferView reads as zeros
@@ -220,4 +233,6 @@ def encode_glb(
     else:
         meta["basis"] = morphs.info
     doc, binary = build_document(animation.template, morphs, keys, {**meta, "model": animation.model_id})
+    targets = doc["meshes"][0]["primitives"][0]["targets"]
+    meta["sparse_targets"] = sum("sparse" in doc["accessors"][t["POSITION"]] for t in targets)
     return Encoded(write_glb(doc, binary), MEDIA_TYPES["glb"], "glb", meta)

@@ -14,8 +14,11 @@ gives a rig to edit in a DCC.
 
 from __future__ import annotations
 
+import io
 import json
+import struct
 import tempfile
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +35,7 @@ from .base import (
     weight_names,
     words_json,
 )
+from .glb import moving_rows
 
 ROOT = "/Face"
 VARIANT_SET = "deformation"
@@ -102,7 +106,8 @@ def _points_mesh(stage: Any, path: str, animation: Animation, material: Any) -> 
     _topology(mesh, animation, material)
     points, extent = mesh.GetPointsAttr(), mesh.GetExtentAttr()
     verts = np.asarray(animation.vertices, dtype=np.float32)
-    lo, hi = verts.min(axis=1), verts.max(axis=1)
+    by_axis = np.ascontiguousarray(verts.transpose(0, 2, 1))  # T × 3 × V: fast contiguous reductions
+    lo, hi = by_axis.min(axis=2), by_axis.max(axis=2)
     for i in range(verts.shape[0]):
         points.Set(Vt.Vec3fArray.FromNumpy(verts[i]), Usd.TimeCode(i))
         extent.Set(Vt.Vec3fArray.FromNumpy(np.stack([lo[i], hi[i]])), Usd.TimeCode(i))
@@ -142,7 +147,7 @@ def _skel_rig(stage: Any, path: str, animation: Animation, material: Any) -> Non
     targets = []
     for name, delta in zip(names, basis, strict=True):
         shape = UsdSkel.BlendShape.Define(stage, f"{path}/Mesh/{_valid_identifier(name, taken)}")
-        rows = np.flatnonzero(np.any(delta != 0, axis=1)).astype(np.int32)
+        rows = moving_rows(delta).astype(np.int32)
         shape.CreateOffsetsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(delta[rows])))
         shape.CreatePointIndicesAttr(Vt.IntArray.FromNumpy(rows))
         targets.append(shape.GetPath())
@@ -187,8 +192,6 @@ def build_stage(animation: Animation, content: str = "all") -> tuple[Any, str]:
 
 
 def encode_usd(animation: Animation, fmt: str = "usda", content: str = "all") -> Encoded:
-    from pxr import Sdf, UsdUtils
-
     stage, space = build_stage(animation, content)
     layer = stage.GetRootLayer()
     if fmt == "usda":
@@ -198,19 +201,32 @@ def encode_usd(animation: Animation, fmt: str = "usda", content: str = "all") ->
             usdc = Path(tmp) / "face.usdc"
             if not layer.Export(str(usdc)):
                 raise RuntimeError("usd-core could not write the usdc layer")
-            if fmt == "usdc":
-                data = usdc.read_bytes()
-            else:
-                usdz = Path(tmp) / "face.usdz"
-                if not UsdUtils.CreateNewUsdzPackage(Sdf.AssetPath(str(usdc)), str(usdz)):
-                    raise RuntimeError("usd-core could not package the usdz")
-                data = usdz.read_bytes()
+            data = usdc.read_bytes()
+        if fmt == "usdz":
+            data = usdz_package("face.usdc", data)
     meta = base_metadata(animation)
     meta.update(content=content, space=space, time_samples=animation.n_frames, end_time_code=stage.GetEndTimeCode())
     if space == "weights":
         meta.update(blendshape_names=weight_names(animation), variant_set=VARIANT_SET,
                     default_variant=stage.GetDefaultPrim().GetVariantSet(VARIANT_SET).GetVariantSelection())  # fmt: skip
     return Encoded(data, MEDIA_TYPES[fmt], fmt, meta)
+
+
+def usdz_package(name: str, layer: bytes) -> bytes:
+    """A one-layer usdz: an uncompressed zip whose file data starts on a 64-byte boundary (the usdz rules).
+
+    Written here rather than by UsdUtils.CreateNewUsdzPackage, which reopens the layer to find dependencies
+    (there are none) and copies it through the file system twice.
+    """
+    header = 30 + len(name.encode())  # local file header: fixed part + file name, then the extra field
+    pad = -(header + 4) % 64
+    info = zipfile.ZipInfo(name, date_time=(2000, 1, 1, 0, 0, 0))
+    info.compress_type = zipfile.ZIP_STORED
+    info.extra = struct.pack("<HH", 0x1986, pad) + b"\0" * pad  # padding field, as usd's own writer uses
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as zf:
+        zf.writestr(info, layer)
+    return buf.getvalue()
 
 
 def stage_summary(data: bytes, fmt: str) -> dict[str, Any]:
