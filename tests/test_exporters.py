@@ -23,7 +23,6 @@ from speechmesh.exporters import (
     format_from_extension,
 )
 from speechmesh.exporters.arrays import decode_f32, decode_npy, decode_npz
-from speechmesh.exporters.avatar import match_targets, name_key
 from speechmesh.exporters.base import clip_keys
 from speechmesh.exporters.glb import read_glb
 from speechmesh.exporters.gltf import encode_glb
@@ -230,6 +229,68 @@ def test_ambiguous_or_missing_content_says_what_to_ask_for(grid):
         encode(weights_animation(grid), "usdz", avatar_glb=b"glTF")
 
 
+# --- every format, both spaces, both templates ---------------------------------------------------------------------
+
+
+def test_every_format_on_both_spaces_and_templates(node, tmp_path, grid, ict):
+    from pxr import UsdGeom
+
+    glbs, expected = {}, {}
+    for tpl in (grid, ict):
+        for anim in (weights_animation(tpl), vertex_animation(tpl, n_frames=16, duration=0.7)):
+            tag = f"{tpl.name}-{'weights' if anim.weights is not None else 'vertex'}"
+            for fmt in FORMATS:
+                content = "offsets" if fmt in ("npy", "f32") else "all"
+                if fmt == "json" and anim.weights is None:
+                    with pytest.raises(UnsupportedContentError):
+                        encode(anim, fmt, content)
+                    continue
+                enc = encode(anim, fmt, content)
+                assert enc.extension == fmt and enc.media_type == MEDIA_TYPES[fmt], tag
+                assert enc.metadata["frame_count"] == anim.n_frames and enc.metadata["fps"] == 25.0
+                json.dumps(enc.metadata)  # goes into response headers / a JSON envelope as is
+                if fmt == "npz":
+                    np.testing.assert_array_equal(decode_npz(enc.data)["offsets"], anim.offsets)
+                elif fmt == "npy":
+                    np.testing.assert_array_equal(decode_npy(enc.data), anim.offsets)
+                elif fmt == "f32":
+                    np.testing.assert_array_equal(decode_f32(enc.data, enc.metadata["shape"]), anim.offsets)
+                elif fmt == "json":
+                    assert json.loads(enc.data)["names"] == tpl.basis_names
+                elif fmt == "glb":
+                    glbs[tag] = enc.data
+                    names = tpl.basis_names if anim.weights is not None else None
+                    expected[tag] = (anim.duration, names, enc.metadata["morph_targets"])
+                else:
+                    stage = open_stage(tmp_path, enc)
+                    points = UsdGeom.Mesh(stage.GetPrimAtPath("/Face/Mesh")).GetPointsAttr()
+                    assert points.GetNumTimeSamples() == anim.n_frames, (tag, fmt)
+                    assert usd_errors(stage) == [], (tag, fmt)
+    results = check_glbs(node, tmp_path, glbs)
+    for tag, (duration, names, n_targets) in expected.items():
+        three = results[tag]["three"]
+        assert len(three["clips"]) == 1 and abs(three["clips"][0]["duration"] - duration) < 1e-6, tag
+        (mesh,) = three["meshes"]
+        assert len(mesh["morphTargetNames"]) == n_targets
+        if names is not None:
+            assert mesh["morphTargetNames"] == names, tag
+
+
+def test_default_head_exports_validate(node, tmp_path):
+    try:
+        from speechmesh.face.default import default_template
+
+        head = default_template()
+    except (ImportError, TemplateError) as exc:
+        pytest.skip(f"default head not available yet: {exc}")
+    anim = weights_animation(head, n_frames=20, duration=0.8)
+    r = check_glbs(node, tmp_path, {"head": encode(anim, "glb").data})["head"]
+    assert r["three"]["meshes"][0]["morphTargetNames"] == head.basis_names
+    assert r["three"]["meshes"][0]["vertexCount"] == head.n_vertices
+    stage = open_stage(tmp_path, encode(anim, "usdz"))
+    assert usd_errors(stage) == []
+
+
 # --- arrays: npz, npy, f32 ---------------------------------------------------------------------------------------------
 
 
@@ -264,6 +325,15 @@ def test_npz_round_trip_carries_arrays_and_metadata_exactly(grid, kind):
 def test_npz_with_one_content_holds_only_that_array(grid):
     got = decode_npz(encode(weights_animation(grid), "npz", "weights").data)
     assert "weights" in got and "offsets" not in got and "vertices" not in got
+
+
+def test_npz_can_be_deflated(grid):
+    from speechmesh.exporters.arrays import encode_npz
+
+    anim = vertex_animation(grid)
+    stored, deflated = encode_npz(anim), encode_npz(anim, compress_level=6)
+    assert len(deflated.data) < len(stored.data)
+    np.testing.assert_array_equal(decode_npz(deflated.data)["offsets"], anim.offsets)
 
 
 @pytest.mark.parametrize("content", ["offsets", "vertices", "weights"])
@@ -510,17 +580,6 @@ def test_usd_leaves_no_temporary_files(grid, tmp_path, monkeypatch):
 # --- avatars -----------------------------------------------------------------------------------------------------
 
 
-def test_blendshape_names_match_forgivingly():
-    assert name_key("eyeBlink_L") == name_key("eyeBlinkLeft") == name_key("EyeBlink.l") == ("eyeblink", "left")
-    assert name_key("blendShape1.jawOpen") == ("jawopen", None)
-    assert name_key("mouthRollLower") == ("mouthrolllower", None)
-    assert name_key("browDownR") == ("browdown", "right")
-    m = match_targets(["browInnerUp", "cheekPuff_L", "cheekPuff_R", "JawOpen"],
-                      ["browInnerUp_L", "browInnerUp_R", "cheekPuff", "jawopen", "wrinkle"])  # fmt: skip
-    assert m.sources == [[0], [0], [1, 2], [3], []]
-    assert m.how == ["split", "split", "merged", "exact", "unmatched"]
-
-
 def ict_avatar(ict: Template) -> bytes:
     """An ICT FaceKit avatar as a user might upload it: its own shapes, an idle clip, a camera, a prop, extras."""
     tpl = copy.copy(ict)
@@ -552,8 +611,9 @@ def test_avatar_gets_an_added_clip_of_its_own_morph_targets(node, tmp_path, ict)
     assert enc.metadata["missing_channels"] == ["tongueOut"]
     assert enc.metadata["unmatched_targets"] == ["wrinkleForehead"]
     targets = enc.metadata["meshes"][0]["targets"]
-    assert targets["browInnerUp_L"] == targets["browInnerUp_R"] == (["browInnerUp"], "split")
-    assert targets["eyeBlink_L"] == (["eyeBlinkLeft"], "exact")
+    assert targets["browInnerUp_L"] == targets["browInnerUp_R"] == ["browInnerUp"]  # a split shape, one channel
+    assert targets["eyeBlink_L"] == ["eyeBlinkLeft"] and targets["cheekPuff_R"] == ["cheekPuff"]
+    assert targets["wrinkleForehead"] == []
 
     # everything the file had is still there, byte for byte where it is data
     before, bin_before = read_glb(avatar)
@@ -586,6 +646,27 @@ def test_avatar_gets_an_added_clip_of_its_own_morph_targets(node, tmp_path, ict)
         assert got["eyeBlink_R"] == pytest.approx(want[col["eyeBlinkRight"]], abs=1e-6)
         assert got["jawOpen"] == pytest.approx(want[col["jawOpen"]], abs=1e-6)
         assert got["wrinkleForehead"] == 0.0
+
+
+def test_avatar_without_a_bin_chunk_and_with_two_instances(node, tmp_path, grid):
+    import base64
+
+    from speechmesh.exporters.glb import write_glb
+
+    doc, binary = read_glb(encode(weights_animation(grid), "glb").data)
+    doc["buffers"][0]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(binary).decode()
+    doc["nodes"].append({"name": "Twin", "mesh": 0, "translation": [0.2, 0.0, 0.0]})
+    doc["scenes"][0]["nodes"].append(1)
+    avatar = write_glb(doc, None)  # buffer embedded as a data URI: the glb has no BIN chunk
+    w = smooth_weights(10, 2, seed=2)
+    anim = Animation(fps=25.0, duration=0.4, template=grid, weights=w, weight_names=["JawOpen", "mouth_smile_L"])
+    enc = encode(anim, "glb", avatar_glb=avatar)
+    assert enc.metadata["missing_channels"] == [] and enc.metadata["unmatched_targets"] == ["browInnerUp"]
+    after, _ = read_glb(enc.data)
+    assert after["buffers"][1] == doc["buffers"][0]  # the embedded buffer kept, now second
+    assert {c["target"]["node"] for c in after["animations"][1]["channels"]} == {0, 1}
+    r = check_glbs(node, tmp_path, {"twins": enc.data})["twins"]
+    assert [round(c["duration"], 6) for c in r["three"]["clips"]] == [0.47, 0.4]
 
 
 def test_avatar_errors_say_what_to_fix(grid, ict):

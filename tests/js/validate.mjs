@@ -11,6 +11,18 @@ import validator from 'gltf-validator';
 import * as THREE from 'three';
 import { GLTFLoader } from 'three/examples/jsm/loaders/GLTFLoader.js';
 
+// three's FileLoader (used for buffers embedded as data: URIs) reports progress with the browser's ProgressEvent.
+if (typeof globalThis.ProgressEvent === 'undefined') {
+  globalThis.ProgressEvent = class ProgressEvent extends Event {
+    constructor(type, init = {}) {
+      super(type);
+      this.lengthComputable = Boolean(init.lengthComputable);
+      this.loaded = init.loaded || 0;
+      this.total = init.total || 0;
+    }
+  };
+}
+
 function parseGlb(bytes) {
   const buffer = bytes.buffer.slice(bytes.byteOffset, bytes.byteOffset + bytes.byteLength);
   return new Promise((resolve, reject) => new GLTFLoader().parse(buffer, '', resolve, reject));

@@ -1,10 +1,9 @@
 """Animate a user's own avatar: their .glb back, unchanged, plus one clip that drives its morph targets.
 
-Targets are matched to the animation's weight channels by name, forgivingly: case and separators do not matter,
-nor a namespace prefix (``blendShape1.jawOpen``); the sides ``_L``/``.L``/``Left``/``_left`` are the same; a
-sided target with no sided channel follows the unsided channel (``browInnerUp_L`` and ``browInnerUp_R`` both
-follow ``browInnerUp``), and an unsided target whose channels come in two sides follows their mean. Unmatched
-targets keep the mesh's default weight; they and the channels that drive nothing are listed in the metadata.
+Targets are matched to the animation's weight channels by the Face templates rules
+(:func:`speechmesh.face.names.match_blendshapes`: case, separators and namespaces ignored, ``_L``/``Left`` alike,
+split shapes driven by one channel, merged shapes by the mean of a pair). Unmatched targets keep the mesh's
+default weight; they and the channels that drive nothing are listed in the metadata.
 
 Everything already in the file (buffers, materials, skins, other animations, extensions, extras) stays as it
 was: new data is appended to the end of the BIN chunk, new accessors and bufferViews after the existing ones.
@@ -12,66 +11,16 @@ was: new data is appended to the end of the BIN chunk, new accessors and bufferV
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from ..animation import Animation
 from ..errors import TemplateError
+from ..face.names import match_blendshapes, retarget
 from .base import MEDIA_TYPES, Encoded, base_metadata, clip_keys, require_weights, weight_names
 from .glb import BufferBuilder, read_glb, write_glb
 
 ANIMATION_NAME = "speechmesh"
-_SEPARATED_SIDE = re.compile(r"[_\-. ](l|left|r|right)$", re.IGNORECASE)
-_CAMEL_SIDE = re.compile(r"(?<=[a-z0-9])(L|R|Left|Right)$")
-_WORD_SIDE = re.compile(r"(left|right)$", re.IGNORECASE)
-
-
-def name_key(name: str) -> tuple[str, str | None]:
-    """(stem, side) of a blendshape name: ``eyeBlink_L``, ``EyeBlinkLeft`` and ``eyeblink.l`` → ("eyeblink", "left")."""
-    rest = name.strip()
-    side = None
-    for pattern in (_SEPARATED_SIDE, _CAMEL_SIDE, _WORD_SIDE):
-        m = pattern.search(rest)
-        if m and m.start() > 0:
-            side = "left" if m.group(1).lower().startswith("l") else "right"
-            rest = rest[: m.start()]
-            break
-    rest = re.split(r"[.:|]", rest)[-1]  # namespace or blendShape-node prefix
-    return re.sub(r"[^a-z0-9]", "", rest.lower()), side
-
-
-@dataclass
-class TargetMatch:
-    """How each of a mesh's targets is driven: by channel indices (averaged), or not at all (empty)."""
-
-    sources: list[list[int]]
-    how: list[str]  # "exact", "split", "merged" or "unmatched"
-
-
-def match_targets(channels: list[str], targets: list[str]) -> TargetMatch:
-    by_key: dict[tuple[str, str | None], int] = {}
-    for i, name in enumerate(channels):
-        by_key.setdefault(name_key(name), i)
-    sources: list[list[int]] = []
-    how: list[str] = []
-    for name in targets:
-        stem, side = name_key(name)
-        if (stem, side) in by_key:
-            sources.append([by_key[stem, side]])
-            how.append("exact")
-        elif side is not None and (stem, None) in by_key:
-            sources.append([by_key[stem, None]])
-            how.append("split")
-        elif side is None and (stem, "left") in by_key and (stem, "right") in by_key:
-            sources.append([by_key[stem, "left"], by_key[stem, "right"]])
-            how.append("merged")
-        else:
-            sources.append([])
-            how.append("unmatched")
-    return TargetMatch(sources, how)
 
 
 @dataclass
@@ -134,27 +83,22 @@ def animate_avatar(animation: Animation, avatar_glb: bytes) -> Encoded:
     key_weights = keys.mix(weights)
     samplers, anim_channels = [], []
     times = builder.accessor(keys.times, minmax=True)
-    used: set[int] = set()
+    used: set[str] = set()
     unmatched: list[str] = []
     report = []
     for mesh in meshes:
-        match = match_targets(channels, mesh.target_names)
-        columns = []
-        for k, src in enumerate(match.sources):
-            if src:
-                columns.append(key_weights[:, src].mean(axis=1))
-                used.update(src)
-            else:
-                columns.append(np.full(len(keys.times), float(mesh.defaults[k]), dtype=np.float32))
-                unmatched.append(mesh.target_names[k])
-        values = builder.accessor(np.stack(columns, axis=1).astype(np.float32).reshape(-1))
-        samplers.append({"input": times, "output": values, "interpolation": "LINEAR"})
+        match = match_blendshapes(channels, mesh.target_names)
+        values = retarget(key_weights, channels, mesh.target_names, match)
+        for k, target in enumerate(mesh.target_names):
+            if target in match.unmatched:
+                values[:, k] = float(mesh.defaults[k])  # rest where nothing drives it, as the file had it
+        used.update(c for chans in match.mapping.values() for c in chans)
+        unmatched += match.unmatched
+        samplers.append({"input": times, "output": builder.accessor(values.reshape(-1)), "interpolation": "LINEAR"})
         for node in mesh.nodes:
             anim_channels.append({"sampler": len(samplers) - 1, "target": {"node": node, "path": "weights"}})
-        drive = zip(mesh.target_names, match.sources, match.how, strict=True)
-        report.append(
-            {"mesh": mesh.name, "nodes": mesh.nodes, "targets": {t: ([channels[i] for i in s], h) for t, s, h in drive}}
-        )
+        targets = {t: list(match.mapping.get(t, ())) for t in mesh.target_names}
+        report.append({"mesh": mesh.name, "nodes": mesh.nodes, "targets": targets, "summary": match.report()})
     doc.setdefault("animations", []).append({"name": ANIMATION_NAME, "samplers": samplers, "channels": anim_channels})
     new_binary = builder.binary()
     doc["buffers"][0]["byteLength"] = len(new_binary)
@@ -165,6 +109,6 @@ def animate_avatar(animation: Animation, avatar_glb: bytes) -> Encoded:
         clip_duration=float(keys.times[-1]),
         meshes=report,
         unmatched_targets=sorted(set(unmatched)),
-        missing_channels=[c for i, c in enumerate(channels) if i not in used],
+        missing_channels=[c for c in channels if c not in used],
     )
     return Encoded(write_glb(doc, new_binary), MEDIA_TYPES["glb"], "glb", meta)

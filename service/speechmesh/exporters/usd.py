@@ -15,7 +15,6 @@ gives a rig to edit in a DCC.
 from __future__ import annotations
 
 import io
-import json
 import struct
 import tempfile
 import zipfile
@@ -227,21 +226,3 @@ def usdz_package(name: str, layer: bytes) -> bytes:
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as zf:
         zf.writestr(info, layer)
     return buf.getvalue()
-
-
-def stage_summary(data: bytes, fmt: str) -> dict[str, Any]:
-    """Stage metadata of an encoded file (for tests and debugging): opens it from a temporary file."""
-    from pxr import Usd
-
-    with tempfile.TemporaryDirectory(prefix="speechmesh-usd-") as tmp:
-        path = Path(tmp) / f"face.{fmt}"
-        path.write_bytes(data)
-        stage = Usd.Stage.Open(str(path))
-        info = {
-            "fps": stage.GetFramesPerSecond(),
-            "start": stage.GetStartTimeCode(),
-            "end": stage.GetEndTimeCode(),
-            "custom": json.loads(json.dumps(dict(stage.GetRootLayer().customLayerData), default=str)),
-        }
-        del stage
-    return info
