@@ -59,9 +59,9 @@ def load_template() -> tuple[Template, str]:
         from speechmesh.face.default import default_template, generate_default_template
 
         try:
-            return default_template(), "default head (committed asset)"
+            return default_template(), "default head (assets/default_head.npz)"
         except TemplateError:
-            return generate_default_template(), "default head (generated in-process: asset not committed yet)"
+            return generate_default_template(), "default head (generated in-process: assets/default_head.npz absent)"
     except ImportError:
         d = np.load(SHARED / "assets" / "ict-facekit" / "face_f16.npz")
         tpl = Template(name="ict-facekit", vertices=d["neutral"].astype(np.float32), faces=d["triangles"],
@@ -176,7 +176,7 @@ NOTES = """\
 Notes. Weight space (the procedural backend, or a model with a blendshape output) is the main path: json and glb
 carry the weights in a few percent of the request, npz/npy/f32 copy the T × V × 3 arrays. glb morph targets are
 written as sparse accessors where a shape moves fewer than 6/7 of the vertices, which keeps the default head's 52
-shapes in about 4 MB. Vertex space glb fits a per-sequence SVD basis (smallest K ≤ 64 within relative error
+shapes to a few MB (dense: 52 × V × 12 bytes). Vertex space glb fits a per-sequence SVD basis (smallest K ≤ 64 within relative error
 1e-3); the lossless option stores every frame as its own target instead. USD must write every frame's points
 (time samples are the format's portable animation), so its cost grows with T × V: usdc and usdz come close to the
 20% budget on the cheap procedural backend, and usda, which prints about 10⁷ floats as text, does not meet it — it
