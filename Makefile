@@ -28,7 +28,12 @@ $(STAMP): pyproject.toml requirements.lock
 	$(PY) -m pip install -q --no-deps -e .
 	@touch $@
 
-deps: apt $(STAMP)
+JS_STAMP := tests/js/node_modules/.installed
+$(JS_STAMP): tests/js/package-lock.json
+	npm ci --prefix tests/js --no-audit --no-fund
+	@touch $@
+
+deps: apt $(STAMP) $(JS_STAMP)
 
 # Re-resolve the lock from pyproject's lower bounds (run by a developer, never by CI).
 lock:

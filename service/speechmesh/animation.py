@@ -41,8 +41,21 @@ class Animation:
         """T × V × 3 vertex offsets from the template."""
         if self.offsets_ is None:
             assert self.weights is not None
-            self.offsets_ = self.template.offsets_from_weights(self.weights).astype(np.float32)
+            self.offsets_ = self.template.offsets_from_weights(self.weights_in_basis_order()).astype(np.float32)
         return self.offsets_
+
+    def weights_in_basis_order(self) -> np.ndarray:
+        """The weights laid out as the template's basis (by name), zero for shapes the animation lacks."""
+        assert self.weights is not None
+        basis_names = list(self.template.basis_names)
+        if self.weight_names == basis_names or not self.weight_names:
+            return self.weights
+        index = {n: i for i, n in enumerate(self.weight_names)}
+        out = np.zeros((self.weights.shape[0], len(basis_names)), np.float32)
+        for j, name in enumerate(basis_names):
+            if name in index:
+                out[:, j] = self.weights[:, index[name]]
+        return out
 
     @property
     def vertices(self) -> np.ndarray:

@@ -80,6 +80,36 @@ def cmd_align(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_animate(args: argparse.Namespace) -> int:
+    """One file in, one file out, through the same pipeline as the service; stage timings on stderr."""
+    from .exporters import encode, format_from_extension
+    from .pipeline import AnimateRequest, Pipeline, PipelineSettings
+
+    started = time.perf_counter()
+    fmt = args.format or format_from_extension(args.out)
+    words = Path(args.words).read_text() if args.words else None
+    settings = PipelineSettings(model_dir=Path(args.model) if args.model else None, engine=args.engine)
+    pipeline = Pipeline(settings)
+    request = AnimateRequest(audio=Path(args.audio).read_bytes(), text=args.text, words=words, style=args.style,
+                             backend=args.backend, transcribe=not args.no_transcribe, blinks=args.blinks,
+                             seed=args.seed)  # fmt: skip
+    animation = pipeline.run(request)
+    t0 = time.perf_counter()
+    avatar = Path(args.avatar).read_bytes() if args.avatar else None
+    encoded = encode(animation, fmt, args.content, avatar_glb=avatar)
+    encode_s = time.perf_counter() - t0
+    Path(args.out).write_bytes(encoded.data)
+    timings = {**animation.metadata["timings"], "encode": encode_s, "total": time.perf_counter() - started}
+    print(" ".join(f"{k}={v:.3f}s" if k != "batch_size" else f"{k}={v}" for k, v in timings.items()),
+          file=sys.stderr)  # fmt: skip
+    for note in animation.metadata["notes"]:
+        print(f"note: {note}", file=sys.stderr)
+    print(json.dumps({"out": args.out, "format": fmt, "frames": animation.n_frames, "fps": animation.fps,
+                      "bytes": len(encoded.data), "transcript": animation.metadata["transcript"],
+                      **{k: v for k, v in encoded.metadata.items() if k in ("unmatched", "missing")}}))  # fmt: skip
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     """Until the service lands: align a real clip and print its timed words."""
     shared = Path(__file__).resolve().parents[3].parent / "shared" / "speech"
@@ -144,6 +174,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-transcribe", action="store_true")
     p.add_argument("--phones", action="store_true", help="list every phone")
     p.set_defaults(func=cmd_align)
+
+    p = sub.add_parser("animate", help="animate one audio file into one output file")
+    p.add_argument("audio")
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--text", help="the transcript (aligned to the audio)")
+    group.add_argument("--words", help="JSON file of [{word, start, end}] in seconds")
+    p.add_argument("--style", help="a style name, or JSON weights of a mix")
+    p.add_argument("--backend", choices=["model", "procedural"], default="model")
+    p.add_argument("--content", choices=["offsets", "vertices", "weights", "all"], default="all")
+    p.add_argument("--format", help="npz npy f32 json glb usda usdc usdz (default: from the extension of -o)")
+    p.add_argument("--avatar", help="an ARKit-named .glb to animate instead of the default head")
+    p.add_argument("--model", help="model directory (default: the bundled model)")
+    p.add_argument("--engine", choices=["onnx", "torch"], default="onnx")
+    p.add_argument("--blinks", action="store_true", help="add seeded natural blinks")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-transcribe", action="store_true", help="without --text: audio-only, no recognition")
+    p.add_argument("-o", "--out", required=True)
+    p.set_defaults(func=cmd_animate)
+
+    from .corpus.cli import add_commands as add_corpus_commands
+
+    add_corpus_commands(sub)  # synth, pseudo-label
 
     p = sub.add_parser("demo", help="a quick look at the front end on a real clip")
     p.set_defaults(func=cmd_demo)
