@@ -92,7 +92,7 @@ class Template:
             basis_names=list(meta.get("basis_names", [])),
             regions={k[len("region_") :]: data[k] for k in data.files if k.startswith("region_")},
             landmarks={k: int(v) for k, v in meta.get("landmarks", {}).items()},
-            uvs=data["uvs"] if "uvs" in data else None,
+            uvs=data["uvs"] if "uvs" in data.files else None,
             meters_per_unit=float(meta.get("meters_per_unit", 1.0)),
             up_axis=str(meta.get("up_axis", "Y")),
         )

@@ -1,0 +1,89 @@
+"""Solve blendshape weights from per-frame vertex offsets (bounded least squares, weights in [0, 1]).
+
+This lets a vertex-space model drive ARKit avatars: offsets on a template with a basis become the weights of its
+named shapes, which then retarget by name (``names.match_blendshapes``).
+
+The normal equations are formed once per template (K × K, K ≈ 52), and each frame's problem is solved on the
+Cholesky-reduced K × K system with scipy's bounded-variable least squares, so the cost per frame does not grow
+with the vertex count. The residual ``‖B w − o‖`` comes from the same normal equations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import cho_factor, solve_triangular
+from scipy.optimize import lsq_linear
+
+from ..errors import TemplateError
+from .template import Template
+
+
+@dataclass
+class FitResult:
+    weights: np.ndarray  # T × K, each in [lower, upper]
+    residual_rms: np.ndarray  # T: per-vertex RMS of the offsets the weights cannot explain (template units)
+    offsets_rms: np.ndarray  # T: per-vertex RMS of the offsets themselves, to judge the residual against
+
+    @property
+    def rms(self) -> float:
+        """Residual RMS over all frames."""
+        return float(np.sqrt(np.mean(self.residual_rms**2)))
+
+
+class BasisFitter:
+    """Precomputed normal equations of one template's basis (optionally over a subset of vertices)."""
+
+    def __init__(
+        self, template: Template, vertices: np.ndarray | None = None, bounds: tuple[float, float] = (0.0, 1.0)
+    ):
+        if template.basis is None or len(template.basis) == 0:
+            raise TemplateError(f"template {template.name!r} has no blendshape basis to fit weights to.")
+        b = template.basis if vertices is None else template.basis[:, np.asarray(vertices)]
+        self.vertex_index = None if vertices is None else np.asarray(vertices)
+        self.n_vertices = b.shape[1]
+        self.k = b.shape[0]
+        self.names = list(template.basis_names)
+        self.bounds = bounds
+        flat = b.reshape(self.k, -1).astype(np.float64)  # K × 3V
+        self._flat = flat
+        gram = flat @ flat.T
+        # a tiny ridge keeps the factorisation defined when two shapes coincide or one is empty
+        gram += np.eye(self.k) * (1e-12 * max(np.trace(gram) / self.k, 1e-30))
+        self._chol = cho_factor(gram, lower=False)[0]  # upper triangular U with UᵀU = gram
+        self._gram = gram
+
+    def fit(self, offsets: np.ndarray) -> FitResult:
+        """Weights for T × V × 3 offsets (or V × 3 for one frame)."""
+        o = np.asarray(offsets, dtype=np.float64)
+        if o.ndim == 2:
+            o = o[None]
+        if self.vertex_index is not None and o.shape[1] != self.n_vertices:
+            o = o[:, self.vertex_index]
+        if o.ndim != 3 or o.shape[1:] != (self.n_vertices, 3):
+            raise TemplateError(f"offsets must be T × {self.n_vertices} × 3 for this template, got {tuple(o.shape)}.")
+        flat = o.reshape(len(o), -1)
+        rhs = flat @ self._flat.T  # T × K, Bᵀo per frame
+        u = np.triu(self._chol)
+        c = solve_triangular(u, rhs.T, trans="T", lower=False).T  # ‖B w − o‖² = ‖U w − c‖² + const
+        lo, hi = self.bounds
+        w = np.empty_like(c)
+        for t in range(len(c)):
+            unconstrained = solve_triangular(u, c[t], lower=False)
+            if np.all(unconstrained >= lo) and np.all(unconstrained <= hi):
+                w[t] = unconstrained
+            else:
+                w[t] = lsq_linear(u, c[t], bounds=(lo, hi), method="bvls", tol=1e-12).x
+        sq = (flat * flat).sum(1)
+        res = sq - 2.0 * (w * rhs).sum(1) + np.einsum("tk,kj,tj->t", w, self._gram, w)
+        return FitResult(
+            weights=w.astype(np.float32),
+            residual_rms=np.sqrt(np.maximum(res, 0.0) / self.n_vertices).astype(np.float32),
+            offsets_rms=np.sqrt(sq / self.n_vertices).astype(np.float32),
+        )
+
+
+def fit_weights(offsets: np.ndarray, template: Template, bounds: tuple[float, float] = (0.0, 1.0)) -> FitResult:
+    """Bounded least-squares blendshape weights for T × V × 3 offsets on ``template``; see :class:`FitResult`."""
+    return BasisFitter(template, bounds=bounds).fit(offsets)
