@@ -85,7 +85,9 @@ def extract_features(
     phones: Sequence[Phone] | None = None,
     text_model: str | None = None,
     transcribe_missing: bool = True,
+    word_vectors: bool = True,
 ) -> ClipFeatures:
+    """Features of one clip; ``word_vectors=False`` skips the language model (the procedural backend)."""
     from .text_features import text_frame_features, text_model_info
 
     t0 = time.perf_counter()
@@ -96,7 +98,9 @@ def extract_features(
         audio, text=text, words=words, phones=phones, transcribe_missing=transcribe_missing
     )
     t2 = time.perf_counter()
-    if words_:
+    if not word_vectors:
+        text_frames = np.zeros((n, 0), dtype=np.float32)
+    elif words_:
         text_frames = text_frame_features(words_, n, fps, model=text_model)
     else:
         text_frames = np.zeros((n, text_model_info(text_model).dim), dtype=np.float32)

@@ -148,6 +148,7 @@ class Pipeline:
             words=words,
             text_model=text_model,
             transcribe_missing=request.transcribe,
+            word_vectors=backend == "model",
         )
         request = replace(request, backend=backend)
         return Prepared(request, audio, features, style, {"decode": decode_s, **features.timings})
