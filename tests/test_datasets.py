@@ -488,3 +488,25 @@ def test_dataset_type_accessors() -> None:
     assert ds.split("train") == [] and ds.subjects() == [] and ds.regions == {}
     with pytest.raises(DatasetError, match="no example with id 'x'"):
         ds.example("x")
+
+
+def test_several_datasets_train_together_only_when_their_outputs_agree(tmp_path):
+    from speechmesh.datasets import load_datasets
+    from speechmesh.datasets.manifest import write_manifest
+    from speechmesh.errors import DatasetError
+
+    def make(folder: Path, width: int, space: str) -> str:
+        folder.mkdir()
+        wav = folder / "a.wav"
+        sf.write(wav, np.zeros(16000, np.float32), 16000)
+        np.save(folder / "t.npy", np.zeros((25, width), np.float32))
+        rows = [{"id": "a", "audio": "a.wav", "target": "t.npy", "subject": "s", "split": "train", "fps": 25}]
+        write_manifest(folder / "manifest.jsonl", rows, {"output_space": space, "fps": 25})
+        return f"manifest:{folder}"
+
+    a, b, c = make(tmp_path / "a", 52, "weights"), make(tmp_path / "b", 52, "weights"), make(tmp_path / "c", 9, "offsets")
+    joined = load_datasets([a, b])
+    assert [e.id for e in joined.examples] == ["a", "1:a"]
+    assert joined.output_dim == 52
+    with pytest.raises(DatasetError, match="must share the output space"):
+        load_datasets([a, c])

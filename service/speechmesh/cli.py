@@ -17,7 +17,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     overrides = {"epochs": args.epochs, "seed": args.seed, "batch_size": args.batch_size, "lr": args.lr,
                  "text_model": args.text_model, "fps": args.fps, "patience": args.patience,
-                 "model_id": args.model_id}  # fmt: skip
+                 "model_id": args.model_id, "val_split": args.val_split, "threads": args.threads}  # fmt: skip
     if args.config:
         settings = TrainSettings.from_file(args.config, **overrides)
     else:
@@ -126,7 +126,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("train", help="train the joint audio-text model on a dataset")
-    p.add_argument("--dataset", required=True, help="KIND:DIR, e.g. faceformer:/data/BIWI or manifest:corpus/")
+    p.add_argument("--dataset", required=True, action="append",
+                   help="KIND:DIR, e.g. faceformer:/data/BIWI or manifest:corpus/ (repeat to train on several)")
+    p.add_argument("--val-split", help="validation split(s), comma-separated (default: val)")
+    p.add_argument("--threads", type=int, help="torch threads")
     p.add_argument("--out", required=True, help="model directory to write (resumes when it holds a checkpoint)")
     p.add_argument("--epochs", type=int)
     p.add_argument("--config", help="JSON training settings (fields of TrainSettings; 'model' for architecture)")
@@ -145,7 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("evaluate", help="LVE, FDD, vertex and weight errors on a dataset split")
     p.add_argument("--model", required=True)
-    p.add_argument("--dataset", required=True)
+    p.add_argument("--dataset", required=True, action="append", help="KIND:DIR (repeat to join several)")
     p.add_argument("--split", default="test_a")
     p.add_argument("--lip-vertices", help="file of lip vertex indices (BIWI/VOCASET)")
     p.add_argument("--upper-vertices", help="file of upper-face vertex indices (BIWI/VOCASET)")

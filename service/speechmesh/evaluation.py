@@ -85,7 +85,7 @@ def sequence_metrics(
 
 def evaluate(
     model_dir: str | Path,
-    dataset_spec: str,
+    dataset_spec: str | Sequence[str],
     split: str,
     *,
     lips_file: str | Path | None = None,
@@ -94,13 +94,13 @@ def evaluate(
     cache_dir: str | Path | None = None,
 ) -> dict[str, object]:
     """Run the model on every clip of ``split`` and average the metrics over clips."""
-    from .datasets import load_dataset
+    from .datasets import load_datasets
     from .inference import Predictor
     from .training import TrainSettings, prepare
 
     predictor = Predictor(model_dir, engine=engine)  # type: ignore[arg-type]
     card = predictor.card
-    dataset = load_dataset(dataset_spec)
+    dataset = load_datasets(dataset_spec if isinstance(dataset_spec, str) else list(dataset_spec))
     examples = dataset.split(split)
     if not examples:
         raise DatasetError(f"split {split!r} of {dataset_spec} is empty; splits present: {dataset.split_names()}")

@@ -21,7 +21,7 @@ import torch
 from tqdm import tqdm
 
 from .audio import decode_audio
-from .datasets import Dataset, Example, load_dataset, load_target
+from .datasets import Dataset, Example, load_datasets, load_target
 from .errors import DatasetError
 from .features import ClipFeatures, cache_key, extract_features, load_features, save_features
 from .inference import BatchInputs, collate
@@ -42,10 +42,11 @@ class TrainSettings:
     fps: float = 25.0
     text_model: str = "minilm"
     model: dict = field(default_factory=dict)  # ModelConfig overrides, e.g. {"modalities": "audio"}
-    val_split: str = "val"
+    val_split: str = "val"  # one split name, or several joined by commas (e.g. "val,val_real")
     patience: int = 0  # stop after this many epochs without a better validation loss (0: never)
     model_id: str = "speechmesh-model"
     max_audio_seconds: float = 120.0
+    threads: int = 0  # torch intra-op threads (0: torch's default)
 
     @classmethod
     def from_file(cls, path: str | Path, **overrides: object) -> TrainSettings:
@@ -159,7 +160,7 @@ def seed_everything(seed: int) -> None:
 
 
 def train(
-    dataset_spec: str,
+    dataset_spec: str | Sequence[str],
     out_dir: str | Path,
     settings: TrainSettings,
     *,
@@ -169,13 +170,15 @@ def train(
 ) -> ModelCard:
     """Train on ``KIND:DIR`` and write a model directory; returns its card."""
     seed_everything(settings.seed)
+    if settings.threads:
+        torch.set_num_threads(settings.threads)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    dataset = load_dataset(dataset_spec)
+    dataset = load_datasets(dataset_spec if isinstance(dataset_spec, str) else list(dataset_spec))
     train_examples = dataset.split("train")
     if not train_examples:
         raise DatasetError(f"{dataset_spec} has no examples in the 'train' split")
-    val_examples = dataset.split(settings.val_split)
+    val_examples = [e for name in settings.val_split.split(",") for e in dataset.split(name.strip())]
     styles = dataset.subjects("train")
     text_info = text_model_info(settings.text_model)
     cfg = ModelConfig.from_dict(

@@ -2,7 +2,7 @@
 Live Link Face importer. Everything comes back as one ``Dataset`` type; ``load_target`` reads a target at any fps.
 """
 
-from .base import Dataset, Example, OutputSpace, load_dataset, load_target, resample_frames
+from .base import Dataset, Example, OutputSpace, load_dataset, load_datasets, load_target, resample_frames
 from .livelink import import_livelink
 from .manifest import write_manifest
 
@@ -12,6 +12,7 @@ __all__ = [
     "OutputSpace",
     "import_livelink",
     "load_dataset",
+    "load_datasets",
     "load_target",
     "resample_frames",
     "write_manifest",

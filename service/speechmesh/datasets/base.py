@@ -8,7 +8,7 @@ targets hold absolute vertices, and the target frame rate. ``load_dataset`` pick
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -176,6 +176,41 @@ def load_dataset(spec: str) -> Dataset:
     if kind == "faceformer":
         return load_faceformer(rest)
     return load_manifest(rest)
+
+
+def load_datasets(specs: str | list[str] | tuple[str, ...]) -> Dataset:
+    """One dataset from one spec, or the union of several that share an output space and basis.
+
+    Example ids are prefixed with the dataset's index when two datasets use the same id.
+    """
+    if isinstance(specs, str):
+        return load_dataset(specs)
+    if not specs:
+        raise DatasetError("no dataset given; pass at least one KIND:DIR.")
+    parts = [load_dataset(s) for s in specs]
+    if len(parts) == 1:
+        return parts[0]
+    first = parts[0]
+    for spec, d in zip(specs[1:], parts[1:], strict=True):
+        if (d.output_space, d.output_dim, list(d.basis_names)) != (first.output_space, first.output_dim, list(first.basis_names)):
+            raise DatasetError(
+                f"{spec} holds {d.output_space} × {d.output_dim} but {specs[0]} holds "
+                f"{first.output_space} × {first.output_dim}; datasets trained together must share the output space."
+            )
+        if d.template_ref != first.template_ref:
+            raise DatasetError(f"{spec} is for template {d.template_ref!r} but {specs[0]} for {first.template_ref!r}.")
+    seen: set[str] = set()
+    examples: list[Example] = []
+    for i, d in enumerate(parts):
+        for e in d.examples:
+            if e.id in seen:
+                e = replace(e, id=f"{i}:{e.id}")
+            seen.add(e.id)
+            examples.append(e)
+    templates = {k: v for d in parts for k, v in d.templates.items()}
+    regions = first.regions if all(not d.regions for d in parts[1:]) else {}
+    return replace(first, kind="+".join(d.kind for d in parts), examples=examples, templates=templates,
+                   regions=regions, layout="+".join(d.layout for d in parts))  # fmt: skip
 
 
 def _guess_kind(spec: str) -> str:
