@@ -3,9 +3,9 @@
 Item *i* of a corpus is a pure function of (seed, i) and the installed voices: sentence *i* of
 ``generate_sentences``, a voice (a quarter of the items go to festival's voices when installed, the rest to the
 espeak-ng voices), a rate and pitch drawn around the sentence's emotion, a split, and augmentation parameters.
-Each item is spoken by its engine, force-aligned (on the clean audio), labelled by the teacher rig in the voice's
-style (which is also the item's "subject"), augmented (reverberation, noise, gain; lengths kept, so the clean
-timings hold) and stored. Items are made in order until the corpus holds ``hours`` of audio; items whose engine
+Each item is spoken by its engine, given a faint noise floor (``with_noise_floor``), force-aligned on this clean
+audio, labelled by the teacher rig in the voice's style (which is also the item's "subject"), augmented
+(reverberation, noise, gain; lengths kept, so the clean timings hold) and stored. Items are made in order until the corpus holds ``hours`` of audio; items whose engine
 fails or whose alignment is rejected are dropped and counted.
 
 Splits: every voice of a few whole espeak-ng variants (about 6 % of them, chosen from the seed) is held out as
@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..audio import decode_audio
+from ..audio import Audio, decode_audio
 from .augment import augment
 from .sentences import Sentence, generate_sentences
 from .store import (
@@ -75,6 +75,7 @@ CHECKPOINT_EVERY = 500  # items; the manifest is rewritten this often during a l
 # Items are made in blocks, each from a fresh aligner (see store.in_fresh_thread); a block is kept or redone whole.
 BLOCK_SIZE = 8
 EXPECTED_BLOCK_S = 20.0  # audio a block yields (8 items of about 3 s, some dropped), until measured
+NOISE_FLOOR_DBFS = -60.0  # about 40 dB under the engines' speech level, the cleanest augmentation's SNR
 ID_PREFIX = "synth"
 _ID_RE = re.compile(rf"^{ID_PREFIX}(\d{{6,}})\.(flac|npy|json)$")
 
@@ -132,7 +133,7 @@ class SynthSummary:
 
 
 def _variant(voice: Voice) -> str | None:
-    return voice.name.partition("+")[2] or None if voice.engine == "espeak-ng" else None
+    return (voice.name.partition("+")[2] or None) if voice.engine == "espeak-ng" else None
 
 
 def held_out_variants(voices: Sequence[Voice], seed: int, share: float = TEST_B_VARIANT_SHARE) -> frozenset[str]:
@@ -190,6 +191,13 @@ class _Context:
     make_targets: TargetMaker | None
 
 
+def with_noise_floor(audio: Audio, seed: int, level_dbfs: float = NOISE_FLOOR_DBFS) -> Audio:
+    """The audio with a faint white noise floor (seeded). Engines write exact digital silence between words, which
+    no microphone records and which throws the aligner's features off (whole sentences then fail to align)."""
+    noise = np.random.default_rng(np.random.SeedSequence([int(seed), 0xF100])).standard_normal(len(audio.samples))
+    return Audio((audio.samples + 10 ** (level_dbfs / 20) * noise).astype(np.float32), audio.sample_rate)
+
+
 def _synth_one(item: SynthItem, ctx: _Context) -> dict:
     """Make one item's files and return its record (written last, so a crash leaves no half item)."""
     from ..alignment import align
@@ -200,7 +208,7 @@ def _synth_one(item: SynthItem, ctx: _Context) -> dict:
     wav = paths.audio.with_suffix(".tts.wav")
     try:
         speak(item.sentence.spoken, item.voice, wav, item.rate, item.pitch)
-        audio = decode_audio(wav, max_seconds=float("inf"))
+        audio = with_noise_floor(decode_audio(wav, max_seconds=float("inf")), item.augment_seed)
     except SynthesisError as exc:
         record = {**base, "status": "failed", "reason": "synthesis", "message": exc.detail}
         write_json(paths.record, record)
