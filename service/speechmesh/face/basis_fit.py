@@ -75,6 +75,7 @@ class BasisFitter:
                 w[t] = unconstrained
             else:
                 w[t] = lsq_linear(u, c[t], bounds=(lo, hi), method="bvls", tol=1e-12).x
+        w = np.clip(w, lo, hi)  # the solver may land a rounding error outside the box
         sq = (flat * flat).sum(1)
         res = sq - 2.0 * (w * rhs).sum(1) + np.einsum("tk,kj,tj->t", w, self._gram, w)
         return FitResult(

@@ -52,15 +52,21 @@ class _Fields:
         band = 0.0009 + 0.008 * smoothstep(0.0, 0.006, foot)
         self.upper = smoothstep(-band, band, e) * self.skin
         self.lower = (1.0 - smoothstep(-band, band, e)) * self.skin
+        dist = part_distances(pre, g)
+        near_upper_teeth = 1.0 - smoothstep(0.0005, 0.002, dist["teeth_upper"])
+        near_lower_teeth = 1.0 - smoothstep(0.0005, 0.002, dist["teeth_lower"])
+        near_tongue = 1.0 - smoothstep(0.0005, 0.003, dist["tongue"])
+        soft = (1.0 - near_upper_teeth) * (1.0 - near_lower_teeth) * (1.0 - near_tongue)  # lips, not teeth
         hw = g.mouth_half_width
         lat = 1.0 - smoothstep(hw - 0.002, hw + 0.012, np.abs(x))
+        lat = lat * soft
         front = smoothstep(0.066, 0.082, z)
         self.lip_u = self.upper * lat * front * (1.0 - smoothstep(0.006, 0.02, e))
         self.lip_l = self.lower * lat * front * (1.0 - smoothstep(0.007, 0.022, -e))
         self.lips = self.lip_u + self.lip_l
         self.lip_u_tight = self.upper * lat * front * (1.0 - smoothstep(0.004, 0.011, e))
         self.lip_l_tight = self.lower * lat * front * (1.0 - smoothstep(0.005, 0.013, -e))
-        self.mouth = _gauss(pre, (0.0, g.mouth_y, 0.09), (0.032, 0.024, 0.05)) * self.skin
+        self.mouth = _gauss(pre, (0.0, g.mouth_y, 0.09), (0.032, 0.024, 0.05)) * self.skin * soft
         # jaw: everything below the line from the mouth back to the hinge, in front of the ear, above the neck
         hinge = np.asarray(g.hinge)
         t = np.clip((0.075 - z) / 0.08, 0.0, 1.0)
@@ -70,12 +76,13 @@ class _Fields:
         behind = smoothstep(hinge[2] - 0.012, hinge[2] + 0.022, z)
         y_mand = -0.118 + (0.118 - 0.085) * np.clip((0.07 - z) / 0.075, 0.0, 1.0)
         neck = smoothstep(y_mand - 0.035, y_mand - 0.003, y)
+        # the teeth are rigid: the upper row stays with the skull, the lower row goes with the jaw
+        below = below * (1.0 - near_upper_teeth) + (1.0 - below) * near_lower_teeth
         self.jaw = below * behind * neck * self.skin
         self.hinge = hinge
         d = self.v - hinge
         rotated = _rot_x(d, g.jaw_open_angle) + hinge
         self.jaw_motion = rotated - self.v + np.array([0.0, -0.001, 0.003])  # small forward glide of the condyle
-        dist = part_distances(pre, g)
         self.tongue = (1.0 - smoothstep(0.0005, 0.004, dist["tongue"])) * smoothstep(0.025, 0.07, z) * self.skin
         self.inner = (np.abs(dist["cavity"]) < 0.0015) & (foot < 0.0) & (z < 0.083)
         # lid closure is calibrated on the meshed margins: the fraction of the nominal fissure that the
@@ -146,7 +153,8 @@ def _mouth_shapes(f: _Fields) -> dict[str, np.ndarray]:
         out[:, 0], out[:, 1], out[:, 2] = dx, dy, dz
         return out
 
-    s["jawOpen"] = f.jaw[:, None] * f.jaw_motion
+    # a wide-open jaw stretches the upper lip up a little, baring the incisor edges
+    s["jawOpen"] = f.jaw[:, None] * f.jaw_motion + vec(dy=0.0018 * f.lip_u_tight)
     s["jawForward"] = vec(dz=0.006 * f.jaw)
     # the jaw swings sideways about a vertical axis through the opposite condyle
     for name, side in (("jawLeft", 1), ("jawRight", -1)):
@@ -156,7 +164,11 @@ def _mouth_shapes(f: _Fields) -> dict[str, np.ndarray]:
         s[name] = f.jaw[:, None] * (_rot_y(d, side * swing) - d)
     # lips close over an open jaw: the lower lip takes back 70 % of the jaw motion, the upper lip comes down 30 %
     a = 0.7
-    s["mouthClose"] = (-a * f.lip_l * f.jaw)[:, None] * f.jaw_motion + ((1 - a) * f.lip_u)[:, None] * f.jaw_motion
+    s["mouthClose"] = (
+        (-a * f.lip_l * f.jaw)[:, None] * f.jaw_motion
+        + ((1 - a) * f.lip_u)[:, None] * f.jaw_motion
+        + vec(dy=-0.0018 * f.lip_u_tight)  # undo jawOpen's upper-lip stretch
+    )
     round_ = 1.0 - np.clip(x / hw, -1, 1) ** 2
     evert = np.exp(-((e / 0.003) ** 2))
     s["mouthFunnel"] = vec(
@@ -217,8 +229,8 @@ def _mouth_shapes(f: _Fields) -> dict[str, np.ndarray]:
     # tongue: glides forward, rises over the lower teeth and flattens; the lips part a little to let it through
     tc = f.g.mouth_y - 0.012
     s["tongueOut"] = vec(
-        dy=f.tongue * (0.013 - 0.5 * (f.v[:, 1] - tc)) - 0.003 * f.lip_l_tight + 0.001 * f.lip_u_tight,
-        dz=0.032 * f.tongue,
+        dy=f.tongue * (0.009 - 0.5 * (f.v[:, 1] - tc)) - 0.003 * f.lip_l_tight + 0.001 * f.lip_u_tight,
+        dz=0.038 * f.tongue,
     )
     return s
 

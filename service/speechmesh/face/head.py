@@ -162,6 +162,20 @@ def _eye_cuts(p: np.ndarray, d: np.ndarray, g: HeadGeometry) -> np.ndarray:
     return d
 
 
+def _teeth(p: np.ndarray, g: HeadGeometry) -> tuple[np.ndarray, np.ndarray]:
+    """Upper and lower dental arches: a shell around the dental ellipse, edges rounded, rooted in the gums."""
+    y = p[:, 1] - g.mouth_y
+
+    def arch(a: float, b: float) -> np.ndarray:
+        shell = np.abs((np.hypot(p[:, 0] / a, (p[:, 2] - 0.050) / b) - 1.0) * a) - 0.0021
+        return sdf.smax(shell, 0.040 - p[:, 2], 0.002)
+
+    # the upper incisors reach just below the lip line in front of the lower ones (overbite and overjet)
+    upper = sdf.smax(sdf.smax(arch(0.019, 0.028), -0.0025 - y, 0.0012), y - 0.022, 0.002)
+    lower = sdf.smax(sdf.smax(arch(0.0172, 0.0255), y + 0.006, 0.0012), -0.026 - y, 0.002)
+    return upper, lower
+
+
 def _mouth(p: np.ndarray, d: np.ndarray, g: HeadGeometry) -> np.ndarray:
     y = p[:, 1] - g.mouth_y
     slit = np.maximum(np.abs(y) - g.slit_half_gap, g.slit_footprint(p))
@@ -170,11 +184,7 @@ def _mouth(p: np.ndarray, d: np.ndarray, g: HeadGeometry) -> np.ndarray:
     cav_xz = (np.hypot(p[:, 0] / a, (p[:, 2] - g.cavity_center_z) / b) - 1.0) * min(a, b)
     cavity = sdf.smax(cav_xz, np.abs(y + 0.002) - 0.017, 0.005)
     d = sdf.smax(d, -cavity, 0.003)
-    # teeth: upper and lower arches (a shell around the dental ellipse), rooted in the gums
-    shell = np.abs((np.hypot(p[:, 0] / 0.019, (p[:, 2] - 0.050) / 0.028) - 1.0) * 0.019) - 0.0021
-    front = 0.040 - p[:, 2]
-    upper_teeth = np.maximum.reduce([shell, front, 0.0012 - y, y - 0.022])
-    lower_teeth = np.maximum.reduce([shell, front, y + 0.0022, -0.025 - y])
+    upper_teeth, lower_teeth = _teeth(p, g)
     d = sdf.smin(d, upper_teeth, 0.0015)
     d = sdf.smin(d, lower_teeth, 0.0015)
     tongue = sdf.ellipsoid(p, (0.0, g.mouth_y - 0.012, 0.044), (0.0145, 0.0065, 0.027))
@@ -195,13 +205,12 @@ def head_sdf(p: np.ndarray, g: HeadGeometry = GEOMETRY) -> np.ndarray:
 def part_distances(p: np.ndarray, g: HeadGeometry = GEOMETRY) -> dict[str, np.ndarray]:
     """Distances to the parts the renderer and the blendshapes tell apart (teeth, tongue, cavity)."""
     y = p[:, 1] - g.mouth_y
-    shell = np.abs((np.hypot(p[:, 0] / 0.019, (p[:, 2] - 0.050) / 0.028) - 1.0) * 0.019) - 0.0021
-    front = 0.040 - p[:, 2]
+    upper_teeth, lower_teeth = _teeth(p, g)
     a, b = g.cavity_axes
     cav_xz = (np.hypot(p[:, 0] / a, (p[:, 2] - g.cavity_center_z) / b) - 1.0) * min(a, b)
     return {
-        "teeth_upper": np.maximum.reduce([shell, front, 0.0012 - y, y - 0.022]),
-        "teeth_lower": np.maximum.reduce([shell, front, y + 0.0022, -0.025 - y]),
+        "teeth_upper": upper_teeth,
+        "teeth_lower": lower_teeth,
         "tongue": sdf.ellipsoid(p, (0.0, g.mouth_y - 0.012, 0.044), (0.0145, 0.0065, 0.027)),
         "cavity": sdf.smax(cav_xz, np.abs(y + 0.002) - 0.017, 0.005),
     }
@@ -319,6 +328,7 @@ def _zip_lips(v: np.ndarray, g: HeadGeometry, eps: float = 0.00008, band: float 
         a <= gap, a * (eps / gap), np.where(a < gap + band, eps + (a - gap) * (gap + band - eps) / band, a)
     )
     w = (1.0 - smoothstep(0.0, 0.003, g.slit_footprint(v))) * smoothstep(0.077, 0.082, v[:, 2])
+    w *= smoothstep(0.0005, 0.002, np.minimum(*_teeth(v, g)))  # the teeth behind the lips keep their shape
     out = v.copy()
     out[:, 1] = g.mouth_y + np.sign(e) * (a + w * (squeezed - a))
     return out
@@ -424,6 +434,8 @@ def _importance(v: np.ndarray, g: HeadGeometry) -> np.ndarray:
         near_margin = np.minimum(np.abs(phi - up_m), np.abs(phi - lo_m)) < 5 * DEG
         rim = near_margin & (r < g.eye_radius + 0.005) & (np.abs(theta) < 0.8 * g.fissure_half_width)
         imp[rim & (v[:, 2] > c[2])] = 200.0  # the margins must stay dense so the lids close cleanly
+    teeth = np.minimum(*_teeth(v, g))
+    imp = np.maximum(imp, 1.0 + 25.0 * np.exp(-((np.maximum(teeth, 0.0) / 0.002) ** 2)))
     d_nose = np.linalg.norm((v - np.array([0.0, -0.036, 0.1])) / np.array([1.6, 1.0, 1.0]), axis=1)
     return np.maximum(imp, 1.0 + 12.0 * np.exp(-((d_nose / 0.012) ** 2)))
 
@@ -479,7 +491,11 @@ def _part_masks(rig: HeadRig) -> dict[str, np.ndarray]:
     masks = {"skin": skin}
     for name in ("teeth_upper", "teeth_lower", "tongue"):
         masks[name] = skin & (dist[name] < 0.0006)
-    inside_mouth = skin & (dist["cavity"] < 0.002) & (g.slit_footprint(rig.pre_zip) < 0.0) & (rig.pre_zip[:, 2] < 0.083)
+    # inside the mouth = on the carved surfaces, well inside the uncarved skin, around the mouth
+    pz = rig.pre_zip
+    carved = _skin(pz, g) < -0.0015
+    near_mouth = ((g.slit_footprint(pz) < 0.004) | (dist["cavity"] < 0.004)) & (np.abs(pz[:, 1] - g.mouth_y) < 0.03)
+    inside_mouth = skin & carved & near_mouth
     masks["mouth_inner"] = inside_mouth & ~masks["teeth_upper"] & ~masks["teeth_lower"] & ~masks["tongue"]
     masks["upper_side"] = rig.pre_zip[:, 1] > g.mouth_y
     p = rig.pre_zip
@@ -498,6 +514,7 @@ def _part_masks(rig: HeadRig) -> dict[str, np.ndarray]:
         & (np.abs(p[:, 1] - brow_y) < brow_h)
     )
     eye = rig.part > 0
+    masks["mouth_inner"] &= ~masks["lips"]
     masks["eyeballs"] = eye
     masks["iris"] = eye & (rig.eye_polar < 0.52)
     masks["pupil"] = eye & (rig.eye_polar < 0.2)
