@@ -296,6 +296,10 @@ def _pcm16(audio: Audio) -> tuple[np.ndarray, int]:
     peak = float(np.max(np.abs(x))) if x.size else 0.0
     if peak > 0:
         x = x * min(0.9 / peak, 100.0)
+    # Digital silence (exact zeros between words, as TTS engines write) leaves the acoustic model no path
+    # through the pause; a fixed-seed dither at about −66 dBFS fixes that and keeps results deterministic.
+    if peak > 0:
+        x = x + np.random.default_rng(0).standard_normal(x.shape) * 5e-4
     pcm = np.clip(np.round(x * 32767.0), -32768, 32767).astype("<i2")
     return pcm, len(pcm) // int(SAMPLE_RATE * FRAME_S)
 
