@@ -128,3 +128,26 @@ def test_the_console_script_reports_bad_datasets_without_a_traceback(tmp_path):
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
     assert "nowhere" in proc.stderr
+
+
+def test_evaluate_reports_weight_errors_by_face_region(weights_manifest, tmp_path, capsys):
+    out = tmp_path / "model"
+    common = ["--dataset", f"manifest:{weights_manifest}", "--cache", str(tmp_path / "cache")]
+    assert main(["train", *common, "--out", str(out), "--epochs", "1", "--modalities", "audio"]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", "--model", str(out), *common, "--split", "val", "--engine", "onnx"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["clips"] == 1
+    assert 0 < result["weight_mae_lower"] < 1 and 0 < result["weight_mae_upper"] < 1
+    report = json.loads(Path(result["report"]).read_text())
+    assert report["per_clip"][0]["id"] == "clip3"
+
+
+def test_evaluate_names_a_missing_split(weights_manifest, tmp_path, capsys):
+    out = tmp_path / "model"
+    common = ["--dataset", f"manifest:{weights_manifest}", "--cache", str(tmp_path / "cache")]
+    assert main(["train", *common, "--out", str(out), "--epochs", "1"]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", "--model", str(out), *common, "--split", "test_z"]) == 2
+    err = capsys.readouterr().err
+    assert "test_z" in err and "train" in err and "val" in err

@@ -67,6 +67,8 @@ class OnnxRunner:
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
         self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        # Ablations drop an input the graph never reads (audio-only has no text), so feed only what it takes.
+        self.inputs = {i.name for i in self.session.get_inputs()}
 
     def __call__(
         self,
@@ -83,7 +85,7 @@ class OnnxRunner:
             "lengths": lengths.astype(np.int64),
             "text_present": text_present.astype(np.float32),
         }
-        return self.session.run(OUTPUT_NAMES, feeds)[0]
+        return self.session.run(OUTPUT_NAMES, {k: v for k, v in feeds.items() if k in self.inputs})[0]
 
 
 def parity_check(model_dir: str | Path, onnx_path: str | Path, frames: tuple[int, ...] = (37, 120)) -> float:
