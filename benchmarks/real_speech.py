@@ -1,0 +1,110 @@
+"""Lip-sync and expression metrics on real speech, for models and the teacher rig, through the service pipeline.
+
+    .venv/bin/python benchmarks/real_speech.py --model default=service/speechmesh/models/default \\
+        --model synthetic_only=/path/to/model --corpus 100 --json docs/results/real_speech.json
+
+For every clip of ../shared/speech and the first N clips of ../shared/corpus's held-out speakers (the real
+corpus's "val_real" split: speakers of the ground-truth LibriSpeech test-other clips), with its transcript:
+
+- ``procedural``: the teacher rig (the procedural backend);
+- ``NAME``: each model given, with the transcript;
+- ``NAME/audio-only``: the same model with no transcript and recognition off (text branch blanked);
+
+and the four metrics of ``speechmesh.lipsync_metrics`` on the default head: bilabial closure, pause closure,
+opening correlation (lip gap vs. RMS loudness over 40 ms) and upper-face activity. The words and phones that the
+metrics are measured against come from forced alignment of the transcript.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from speechmesh.audio import decode_audio, loudness_envelope
+from speechmesh.corpus.real import is_test_other_ground_truth
+from speechmesh.lipsync_metrics import clip_metrics
+from speechmesh.pipeline import AnimateRequest, Pipeline, PipelineSettings
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared"
+METRICS = ("bilabial_closure", "pause_closure", "opening_correlation", "upper_face_activity")
+
+
+def real_clips(corpus_n: int) -> list[tuple[str, Path, str]]:
+    out = []
+    with open(SHARED / "speech" / "manifest.tsv", newline="") as f:
+        out += [(r["file"], SHARED / "speech" / r["file"], r["transcript"]) for r in csv.DictReader(f, delimiter="\t")]
+    if corpus_n:
+        with open(SHARED / "corpus" / "manifest.tsv", newline="") as f:
+            rows = list(csv.DictReader(f, delimiter="\t"))
+        held = {r["speaker"] for r in rows if is_test_other_ground_truth(r)}
+        out += [(r["file"], SHARED / "corpus" / r["file"], r["transcript"]) for r in rows if r["speaker"] in held][
+            :corpus_n
+        ]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", action="append", default=[], help="NAME=MODEL_DIR (repeatable)")
+    p.add_argument("--corpus", type=int, default=100, help="held-out corpus clips to add to ../shared/speech")
+    p.add_argument("--json", type=Path, help="write the full report here")
+    args = p.parse_args(argv)
+
+    systems: dict[str, tuple[Pipeline, str, bool]] = {}
+    procedural = Pipeline(PipelineSettings(model_dir=Path("/nonexistent"), engine="torch"))
+    systems["procedural"] = (procedural, "procedural", True)
+    for spec in args.model:
+        name, _, path = spec.partition("=")
+        pipe = Pipeline(PipelineSettings(model_dir=Path(path), engine="onnx"))
+        systems[name] = (pipe, "model", True)
+        systems[f"{name}/audio-only"] = (pipe, "model", False)
+    template = procedural.template
+
+    per: dict[str, list[dict[str, float]]] = {s: [] for s in systems}
+    seconds = {s: 0.0 for s in systems}
+    audio_total = 0.0
+    clips = real_clips(args.corpus)
+    for i, (name, path, transcript) in enumerate(clips):
+        audio = decode_audio(path)
+        fps = None
+        reference = None
+        for system, (pipe, backend, with_text) in systems.items():
+            request = AnimateRequest(audio=audio, text=transcript if with_text else None, backend=backend,
+                                     transcribe=False)  # fmt: skip
+            t0 = time.perf_counter()
+            animation = pipe.run(request)
+            seconds[system] += time.perf_counter() - t0
+            if reference is None:  # the teacher's alignment of the transcript is what metrics measure against
+                reference = pipe.prepare(AnimateRequest(audio=audio, text=transcript, backend="procedural")).features
+                fps = animation.fps
+            assert animation.fps == fps, "systems must share a frame rate to be compared"
+            loud = loudness_envelope(audio, fps, window_s=0.04)
+            m = clip_metrics(animation.weights, template, reference.words, reference.phones, loud, fps)
+            per[system].append({"clip": name, **m})
+        audio_total += audio.duration
+        print(f"[{i + 1}/{len(clips)}] {name}", file=sys.stderr)
+
+    summary = {
+        system: {
+            **{k: round(float(np.nanmean([c[k] for c in rows])), 4) for k in METRICS},
+            "real_time_factor": round(seconds[system] / audio_total, 4),
+        }
+        for system, rows in per.items()
+    }
+    report = {"clips": len(clips), "audio_seconds": round(audio_total, 1), "summary": summary, "per_clip": per}
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
+    print(json.dumps({"clips": len(clips), "summary": summary}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
