@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,7 +14,7 @@ import torch
 
 from .features import ClipFeatures
 from .model import JointAudioTextModel
-from .modeldir import ONNX_FILE, ModelCard, load_model_dir
+from .modeldir import CARD_FILE, ONNX_FILE, WEIGHTS_FILE, ModelCard, load_model_dir
 
 Engine = Literal["onnx", "torch"]
 
@@ -53,6 +55,18 @@ def run_torch(model: JointAudioTextModel, batch: BatchInputs) -> np.ndarray:
     return out.numpy()
 
 
+def onnx_cache_path(model_dir: str | Path) -> Path:
+    """Where a model directory without ``model.onnx`` gets its export (the package folder may be read-only).
+
+    Keyed by the weights' and card's contents, so a retrained model never reuses a stale graph.
+    """
+    digest = hashlib.sha1()
+    for name in (WEIGHTS_FILE, CARD_FILE):
+        digest.update((Path(model_dir) / name).read_bytes())
+    root = Path(os.environ.get("SPEECHMESH_CACHE", Path.home() / ".cache" / "speechmesh"))
+    return root / "onnx" / f"{digest.hexdigest()[:16]}.onnx"
+
+
 class Predictor:
     """A loaded model directory; ``engine="onnx"`` (the serving default) needs ``model.onnx`` beside it."""
 
@@ -65,7 +79,12 @@ class Predictor:
 
             onnx_path = Path(model_dir) / ONNX_FILE
             if not onnx_path.is_file():
-                export_onnx(model_dir)
+                onnx_path = onnx_cache_path(model_dir)
+                if not onnx_path.is_file():
+                    onnx_path.parent.mkdir(parents=True, exist_ok=True)
+                    tmp = onnx_path.with_suffix(f".{os.getpid()}.tmp")
+                    export_onnx(model_dir, tmp)
+                    tmp.replace(onnx_path)
             self._onnx = OnnxRunner(onnx_path, threads=threads)
 
     @property
