@@ -111,14 +111,16 @@ def cmd_animate(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    """Until the service lands: align a real clip and print its timed words."""
-    shared = Path(__file__).resolve().parents[3].parent / "shared" / "speech"
-    clip = shared / "cmusphinx_goforward.wav"
+    """Animate a real clip with the bundled model into a glb, to see the whole pipeline work."""
+    clip = Path(__file__).resolve().parents[3].parent / "shared" / "speech" / "cmusphinx_goforward.wav"
     if not clip.is_file():
-        print("demo clip not found; run `speechmesh align AUDIO --text ...` on a file of yours", file=sys.stderr)
+        print("demo clip not found; run `speechmesh animate AUDIO --text ... -o out.glb` on a file of yours",
+              file=sys.stderr)  # fmt: skip
         return 1
-    ns = argparse.Namespace(audio=str(clip), text="go forward ten meters", no_transcribe=False, phones=False)
-    return cmd_align(ns)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    ns = build_parser().parse_args(["animate", str(clip), "--text", "go forward ten meters", "-o", str(out)])
+    return cmd_animate(ns)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -200,7 +202,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_corpus_commands(sub)  # synth, pseudo-label
 
-    p = sub.add_parser("demo", help="a quick look at the front end on a real clip")
+    p = sub.add_parser("demo", help="animate a real clip with the bundled model into a glb")
+    p.add_argument("-o", "--out", default=".cache/demo/goforward.glb")
     p.set_defaults(func=cmd_demo)
     return parser
 
