@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
                "train_seconds": card.training["seconds"], "train_minutes_of_audio": card.training["train_minutes"]}  # fmt: skip
         for split, spec in (("test_a", [synth]), ("test_b", [synth]), ("val_real", [real])):
             r = evaluate(args.out / name, spec, split, cache_dir=cache, engine="onnx")
-            row[split] = {k: round(float(r[k]), 6) for k in KEYS if k in r}
+            row[split] = {k: float(f"{r[k]:.5g}") for k in KEYS if k in r}
         results[name] = row
         print(json.dumps({name: row}), file=sys.stderr)
     report = {"epochs_each": args.epochs, "results": results}
