@@ -17,7 +17,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     overrides = {"epochs": args.epochs, "seed": args.seed, "batch_size": args.batch_size, "lr": args.lr,
                  "text_model": args.text_model, "fps": args.fps, "patience": args.patience,
-                 "model_id": args.model_id, "val_split": args.val_split, "threads": args.threads}  # fmt: skip
+                 "model_id": args.model_id, "val_split": args.val_split, "threads": args.threads,
+                 "lip_gap_weight": args.lip_gap_weight}  # fmt: skip
     if args.config:
         settings = TrainSettings.from_file(args.config, **overrides)
     else:
@@ -123,6 +124,25 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return cmd_animate(ns)
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    """The REST service under uvicorn; flags override SPEECHMESH_* environment variables."""
+    import logging
+
+    import uvicorn
+
+    from .server.app import create_app
+    from .server.settings import ServerSettings
+
+    flags = {k: v for k, v in vars(args).items() if k not in ("func", "command") and v is not None}
+    settings = ServerSettings(**flags)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    print(f"speechmesh: serving http://{settings.host}:{settings.port} (gRPC port {settings.grpc_port} is reserved "
+          "for the gRPC front end)", file=sys.stderr)  # fmt: skip
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info",
+                timeout_graceful_shutdown=int(settings.graceful_shutdown_seconds) or None)  # fmt: skip
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="speechmesh", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -132,6 +152,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="KIND:DIR, e.g. faceformer:/data/BIWI or manifest:corpus/ (repeat to train on several)")
     p.add_argument("--val-split", help="validation split(s), comma-separated (default: val)")
     p.add_argument("--threads", type=int, help="torch threads")
+    p.add_argument("--lip-gap-weight", type=float,
+                   help="weight of an auxiliary lip-opening loss (weights datasets on the default head; 0: plain MSE)")
     p.add_argument("--out", required=True, help="model directory to write (resumes when it holds a checkpoint)")
     p.add_argument("--epochs", type=int)
     p.add_argument("--config", help="JSON training settings (fields of TrainSettings; 'model' for architecture)")
@@ -201,6 +223,27 @@ def build_parser() -> argparse.ArgumentParser:
     from .corpus.cli import add_commands as add_corpus_commands
 
     add_corpus_commands(sub)  # synth, pseudo-label
+
+    p = sub.add_parser("serve", help="run the REST service (uvicorn); flags override SPEECHMESH_* variables")
+    p.add_argument("--host", help="default 127.0.0.1")
+    p.add_argument("--port", type=int, help="default 8000")
+    p.add_argument("--grpc-port", type=int, help="default 50051 (served once the gRPC front end lands)")
+    p.add_argument("--model-dir", help="model directory (default: the bundled model)")
+    p.add_argument("--backend", choices=["model", "procedural"], help="backend of requests that name none")
+    p.add_argument("--engine", choices=["onnx", "torch"])
+    p.add_argument("--workers", type=int, help="preprocessing workers (default: the number of cores)")
+    p.add_argument("--prepare-mode", choices=["process", "thread"], help="preprocessing workers' kind")
+    p.add_argument("--inference-workers", type=int, help="model workers, each with its own ONNX Runtime session")
+    p.add_argument("--threads-per-worker", type=int, help="ONNX Runtime threads per model worker")
+    p.add_argument("--max-batch-size", type=int)
+    p.add_argument("--max-batch-wait", type=float, help="seconds a batch waits for more requests")
+    p.add_argument("--queue-length", type=int, help="requests held at once; one more gets 503")
+    p.add_argument("--request-timeout", type=float, help="seconds before a request gets 504")
+    p.add_argument("--max-audio-seconds", type=float)
+    p.add_argument("--max-upload-bytes", type=int)
+    p.add_argument("--cors-origins", help="comma-separated origins allowed to call from a browser")
+    p.add_argument("--api-keys", help="comma-separated bearer keys (better: SPEECHMESH_API_KEYS)")
+    p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("demo", help="animate a real clip with the bundled model into a glb")
     p.add_argument("-o", "--out", default=".cache/demo/goforward.glb")

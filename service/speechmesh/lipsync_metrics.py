@@ -47,6 +47,14 @@ def lip_gap(weights: np.ndarray, template: Template, names: Sequence[str] = ARKI
     w = np.asarray(weights, dtype=np.float64)
     if w.ndim != 2 or w.shape[1] != len(names):
         raise ValueError(f"weights must be T × {len(names)} (one column per name), got shape {w.shape}.")
+    return np.maximum(w @ lip_gap_direction(template, names), 0.0)
+
+
+def lip_gap_direction(template: Template, names: Sequence[str] = ARKIT_BLENDSHAPES) -> np.ndarray:
+    """The (len(names),) vector whose dot product with a frame's weights is its lip opening before flooring.
+
+    The gap is linear in the weights, so training can put a loss on it (see ``training.TrainSettings``).
+    """
     if template.basis is None:
         raise TemplateError(f"template {template.name!r} has no blendshape basis, so weights cannot move its lips.")
     missing = [k for k in ("upper_lip_mid", "lower_lip_mid") if k not in template.landmarks]
@@ -63,10 +71,11 @@ def lip_gap(weights: np.ndarray, template: Template, names: Sequence[str] = ARKI
     if not pairs:
         raise TemplateError(f"template {template.name!r} shares no blendshape names with the weights.")
     cols, shapes = (list(x) for x in zip(*pairs, strict=True))
-    # Only the two landmark vertices matter: (K, 2) displacement along the up axis.
+    # Only the two landmark vertices matter: displacement along the up axis, upper minus lower.
     basis = template.basis[shapes][:, [upper, lower], axis].astype(np.float64)
-    moved = w[:, cols] @ basis  # (T, 2) displacement of the upper and lower landmark from the neutral
-    return np.maximum(moved[:, 0] - moved[:, 1], 0.0)
+    direction = np.zeros(len(names))
+    direction[cols] = basis[:, 0] - basis[:, 1]
+    return direction
 
 
 def speaking_mask(words: Sequence[Word], n_frames: int, fps: float) -> np.ndarray:

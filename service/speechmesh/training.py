@@ -47,6 +47,10 @@ class TrainSettings:
     model_id: str = "speechmesh-model"
     max_audio_seconds: float = 120.0
     threads: int = 0  # torch intra-op threads (0: torch's default)
+    # Weight of an auxiliary loss on the lip opening (weights-space datasets on the default head), in units of
+    # the opening at jawOpen = 1. 0 is the paper's plain MSE. Short bilabial closures barely move the MSE of 52
+    # channels, so a model trained on MSE alone smooths them away; the opening is linear in the weights.
+    lip_gap_weight: float = 0.0
 
     @classmethod
     def from_file(cls, path: str | Path, **overrides: object) -> TrainSettings:
@@ -134,6 +138,26 @@ def masked_mse(pred: torch.Tensor, target: torch.Tensor, lengths: torch.Tensor) 
     return ((pred - target) ** 2 * mask).sum() / (mask.sum() * pred.shape[-1])
 
 
+def lip_gap_direction_for(dataset: Dataset) -> torch.Tensor | None:
+    """The lip-opening direction in the dataset's weight space, normalised so that jawOpen = 1 opens by 1."""
+    if dataset.output_space != "weights" or dataset.template_ref != "default":
+        return None
+    from .face.default import default_template
+    from .lipsync_metrics import lip_gap_direction
+
+    direction = lip_gap_direction(default_template(), dataset.basis_names)
+    scale = direction[dataset.basis_names.index("jawOpen")] if "jawOpen" in dataset.basis_names else 0.0
+    return torch.from_numpy(direction / (scale or np.abs(direction).max())).float()
+
+
+def lip_gap_loss(pred: torch.Tensor, target: torch.Tensor, lengths: torch.Tensor, direction: torch.Tensor) -> torch.Tensor:
+    """MSE of the (floored) lip opening over valid frames."""
+    mask = (torch.arange(pred.shape[1]).unsqueeze(0) < lengths.unsqueeze(1)).to(pred.dtype)
+    gap_pred = torch.relu(pred @ direction)
+    gap_target = torch.relu(target @ direction)
+    return (((gap_pred - gap_target) ** 2) * mask).sum() / mask.sum()
+
+
 def evaluate_loss(model: JointAudioTextModel, items: Sequence[tuple[Prepared, np.ndarray]]) -> float:
     model.eval()
     total, frames = 0.0, 0
@@ -205,6 +229,7 @@ def train(
         state = ckpt["state"]
         torch.set_rng_state(ckpt["torch_rng"])
         log(f"resumed from {ckpt_path} after epoch {state['epoch']}")
+    gap_direction = lip_gap_direction_for(dataset) if settings.lip_gap_weight > 0 else None
     rng = np.random.default_rng(settings.seed)
     for _ in range(state["epoch"]):
         rng.permutation(len(train_items))  # replay the shuffles of the epochs already done
@@ -242,7 +267,11 @@ def train(
             batch = collate([(p.features, s) for p, s in items])
             batch.text_present = batch.text_present * (~drop[idx]).astype(np.float32)
             pred = model(*to_tensors(batch))
-            loss = masked_mse(pred, padded_targets([p for p, _ in items]), torch.from_numpy(batch.lengths))
+            target = padded_targets([p for p, _ in items])
+            lengths = torch.from_numpy(batch.lengths)
+            loss = masked_mse(pred, target, lengths)
+            if gap_direction is not None:
+                loss = loss + settings.lip_gap_weight * lip_gap_loss(pred, target, lengths, gap_direction)
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
@@ -293,6 +322,7 @@ def training_summary(spec: str, settings: TrainSettings, train_items, val_items,
         "seconds": round(state["seconds"], 1),
         "lr": settings.lr,
         "batch_size": settings.batch_size,
+        "lip_gap_weight": settings.lip_gap_weight,
         "seed": settings.seed,
         "history": state["history"],
     }
