@@ -15,6 +15,7 @@ from pathlib import Path
 
 from speechmesh.modeldir import read_card, write_card
 
+ROOT = Path(__file__).resolve().parents[1]
 TARGETS = {"bilabial_closure": 0.8, "pause_closure": 0.8, "opening_correlation": 0.5}
 
 
@@ -105,9 +106,12 @@ def main(argv: list[str] | None = None) -> int:
             "| system | bilabial closure | pause closure | opening correlation | upper-face activity | real-time factor |",
             "| --- | ---: | ---: | ---: | ---: | ---: |",
         ]
+        def mark(m: dict, key: str) -> str:
+            return f"{fmt(m[key], 3)} {'✓' if m[key] >= TARGETS[key] else '✗'}"
+
         for name, m in s.items():
-            lines.append(f"| {name} | {fmt(m['bilabial_closure'], 3)} | {fmt(m['pause_closure'], 3)} | "
-                         f"{fmt(m['opening_correlation'], 3)} | {fmt(m['upper_face_activity'], 4)} | {fmt(m['real_time_factor'], 3)} |")  # fmt: skip
+            lines.append(f"| {name} | {mark(m, 'bilabial_closure')} | {mark(m, 'pause_closure')} | "
+                         f"{mark(m, 'opening_correlation')} | {fmt(m['upper_face_activity'], 4)} | {fmt(m['real_time_factor'], 3)} |")  # fmt: skip
     if ablation:
         lines += [
             "",
@@ -145,7 +149,9 @@ def main(argv: list[str] | None = None) -> int:
     ]
     text = "\n".join(lines) + "\n"
     (args.model / "MODEL_CARD.md").write_text(text)
-    print(args.model / "MODEL_CARD.md")
+    docs = ROOT / "docs" / "default_model.md"
+    docs.write_text(text.replace("../../../../docs/images/", "images/"))
+    print(args.model / "MODEL_CARD.md", docs)
     return 0
 
 
