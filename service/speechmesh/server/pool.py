@@ -1,0 +1,613 @@
+"""The worker pool that every front end (REST now, gRPC later) submits to.
+
+A request goes through the pipeline's three stages:
+
+1. ``prepare`` (decode, mel, alignment or recognition, word vectors) on one of ``workers`` preprocessing workers,
+   processes by default: pocketsphinx holds the GIL for the whole of an alignment, so threads would neither run
+   two alignments at once nor leave the event loop free meanwhile. Procedural requests also run their backend
+   there; they have nothing to batch.
+2. the model, on ``inference_workers`` threads, each with its own ONNX Runtime session: a dynamic batcher takes
+   the prepared requests that are waiting, up to ``max_batch_size`` and at most ``max_batch_wait`` seconds after
+   the oldest arrived, and runs them as one padded batch (the model masks the padding, so a batched result
+   equals the unbatched one; tests/test_model.py).
+3. ``finish`` (clip, blinks, the Animation), cheap, right after the batch.
+
+``encode`` runs on the same preprocessing workers, so no CPU-heavy step runs in the caller's thread.
+
+The pool holds at most ``queue_length`` requests; one more raises QueueFullError (HTTP 503 with Retry-After).
+A request whose deadline passes raises RequestTimeoutError (504); a request that times out or is cancelled (the
+client went away) is dropped from whatever queue it waits in, so no worker spends time on it. ``close`` stops
+admitting requests and finishes those in flight.
+
+The public API is thread-safe and loop-agnostic: ``await pool.submit(request, deadline)`` from any event loop,
+``pool.run(request, timeout)`` from any thread, or ``pool.submit_future`` for a concurrent.futures.Future.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import logging
+import math
+import multiprocessing
+import os
+import queue
+import threading
+import time
+from concurrent.futures import Executor, Future, InvalidStateError, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, Literal
+
+import numpy as np
+
+from ..animation import Animation
+from ..errors import SpeechmeshError
+from ..exporters import Encoded, encode
+from ..pipeline import AnimateRequest, Pipeline, PipelineSettings, Prepared
+
+log = logging.getLogger("speechmesh.server")
+
+# --- errors a front end maps to a status ----------------------------------------------------------------------
+
+
+class QueueFullError(SpeechmeshError):
+    http_status = 503
+    grpc_code = "RESOURCE_EXHAUSTED"
+    kind = "queue-full"
+
+    def __init__(self, detail: str, retry_after: int = 1) -> None:
+        super().__init__(detail)
+        self.retry_after = retry_after
+
+
+class RequestTimeoutError(SpeechmeshError):
+    http_status = 504
+    grpc_code = "DEADLINE_EXCEEDED"
+    kind = "timeout"
+
+
+class PoolClosedError(SpeechmeshError):
+    http_status = 503
+    grpc_code = "UNAVAILABLE"
+    kind = "shutting-down"
+
+
+class WorkerCrashedError(SpeechmeshError):
+    http_status = 503
+    grpc_code = "UNAVAILABLE"
+    kind = "worker-crashed"
+
+
+# --- settings, observer, statistics ---------------------------------------------------------------------------
+
+
+@dataclass
+class PoolSettings:
+    workers: int = 2  # preprocessing (and encoding) workers
+    prepare_mode: Literal["process", "thread"] = "process"
+    inference_workers: int = 1  # model threads, each with its own ONNX Runtime session
+    max_batch_size: int = 8
+    max_batch_wait: float = 0.005  # seconds after the oldest waiting request
+    queue_length: int = 64  # requests held at once (waiting or in any stage)
+    request_timeout: float = 60.0  # seconds, when a submit names no deadline
+    warmup: bool = True
+    torch_threads: int = 1  # per preprocessing process: more only oversubscribes the cores the workers share
+
+
+class PoolObserver:
+    """What the pool reports; metrics.py turns it into Prometheus series. Every method may run in any thread."""
+
+    def stage(self, name: str, seconds: float) -> None: ...
+
+    def batch(self, size: int, seconds: float) -> None: ...
+
+    def dropped(self, reason: str) -> None: ...
+
+    def skipped(self, stage: str) -> None: ...
+
+    def completed(self, audio_seconds: float) -> None: ...
+
+
+@dataclass
+class PoolStats:
+    submitted: int = 0
+    completed: int = 0
+    failed: int = 0
+    rejected: int = 0  # refused at admission (queue full or closed)
+    prepared: int = 0
+    batches: int = 0
+    batched_items: int = 0
+    batch_sizes: collections.Counter = field(default_factory=collections.Counter)
+    dropped: collections.Counter = field(default_factory=collections.Counter)  # reason → requests
+    skipped: collections.Counter = field(default_factory=collections.Counter)  # stage never run → requests
+
+    @property
+    def mean_batch_size(self) -> float:
+        return self.batched_items / self.batches if self.batches else 0.0
+
+
+class _Job(Future):
+    """One request's future, with what the stages need to know about it."""
+
+    def __init__(self, request: AnimateRequest, deadline: float) -> None:
+        super().__init__()
+        self.request = request
+        self.deadline = deadline
+        self.drop_reason: str | None = None
+        self.submitted = time.monotonic()
+        self.dispatched = 0.0
+        self.batched = 0.0
+        self.prepared: Prepared | None = None
+
+
+# --- what runs on a preprocessing worker ----------------------------------------------------------------------
+
+_WORKER_PIPELINE: Pipeline | None = None  # in a worker process
+
+
+def _init_process(settings: PipelineSettings, warmup: bool, torch_threads: int) -> None:
+    global _WORKER_PIPELINE
+    import torch
+
+    torch.set_num_threads(torch_threads)
+    # A worker only reads the model card; the torch engine skips building an ONNX Runtime session it never runs.
+    _WORKER_PIPELINE = Pipeline(replace(settings, engine="torch"))
+    _WORKER_PIPELINE.has_model  # noqa: B018 - load now, not on the first request
+    if warmup:
+        warm_up(_WORKER_PIPELINE)
+
+
+def _process_pid() -> int:
+    time.sleep(0.05)  # long enough that every worker of a burst takes one, so all of them start and warm up
+    return os.getpid()
+
+
+def prepare_one(pipeline: Pipeline, request: AnimateRequest) -> tuple[Prepared, np.ndarray | None]:
+    """Stage 1; the procedural backend's output too, since it has no model to batch."""
+    prepared = pipeline.prepare(request)
+    output = pipeline.infer([prepared])[0] if prepared.request.backend == "procedural" else None
+    prepared.request = replace(prepared.request, audio=b"")  # decoded in prepared.audio; do not ship it back
+    return prepared, output
+
+
+def _prepare_in_process(request: AnimateRequest) -> tuple[Prepared, np.ndarray | None]:
+    assert _WORKER_PIPELINE is not None
+    return prepare_one(_WORKER_PIPELINE, request)
+
+
+def _encode_in_process(payload: dict[str, Any], fmt: str, content: str) -> Encoded:
+    """Encode on a worker; the (large, identical) default template is the worker's own, not shipped."""
+    assert _WORKER_PIPELINE is not None
+    return encode(Animation(template=_WORKER_PIPELINE.template, **payload), fmt, content)
+
+
+def warm_up(pipeline: Pipeline) -> None:
+    """One short request per backend through every stage this process runs: decoders, text model, first call."""
+    from ..audio import Audio
+
+    rng = np.random.default_rng(0)
+    audio = Audio((0.05 * rng.standard_normal(16000)).astype(np.float32))
+    words = [{"word": "hello", "start": 0.2, "end": 0.6}]
+    for backend in ("model", "procedural") if pipeline.has_model else ("procedural",):
+        pipeline.prepare(AnimateRequest(audio=audio, text="hello", backend=backend, transcribe=False))
+        pipeline.prepare(AnimateRequest(audio=audio, words=words, backend=backend))
+
+
+def _warm_model(pipeline: Pipeline) -> None:
+    """First ONNX Runtime run of a session (graph optimisation, allocations) on a blank batch."""
+    from ..features import ClipFeatures
+
+    card = pipeline.predictor.card
+    blank = ClipFeatures(mel=np.full((25, card.config.n_mels), -100.0, np.float32),
+                         text=np.zeros((25, card.config.text_dim), np.float32), words=[], phones=[],
+                         text_present=False)  # fmt: skip
+    pipeline.predictor.predict_many([(blank, np.full(len(card.styles), 1.0 / len(card.styles), np.float32))])
+
+
+# --- the pool -------------------------------------------------------------------------------------------------
+
+
+class WorkerPool:
+    """Preprocessing workers, a dynamic batcher over model workers, admission, deadlines and drops."""
+
+    def __init__(
+        self,
+        pipeline: Pipeline | PipelineSettings | None = None,
+        settings: PoolSettings | None = None,
+        observer: PoolObserver | None = None,
+    ) -> None:
+        self.pipeline = pipeline if isinstance(pipeline, Pipeline) else Pipeline(pipeline)
+        self.settings = settings or PoolSettings()
+        self.observer = observer or PoolObserver()
+        self.stats = PoolStats()
+        self._lock = threading.Lock()
+        self._idle = threading.Condition(self._lock)
+        self._jobs: set[_Job] = set()
+        self._encodes: set[Future] = set()
+        self._closed = False
+        self._started = False
+        self._up = False  # start() finished
+        self._service_ema = 1.0  # seconds per request, for Retry-After
+        # stage 1: the coordinator thread owns this deque and the count of jobs on workers
+        self._events: queue.Queue = queue.Queue()
+        self._waiting: collections.deque[_Job] = collections.deque()
+        self._preparing = 0
+        # stage 2: the batch queue
+        self._batch_cond = threading.Condition()
+        self._batch_queue: collections.deque[_Job] = collections.deque()
+        self._stopping = False
+        self._threads: list[threading.Thread] = []
+        self._executor: Executor | None = None
+        self._model_pipelines: list[Pipeline] = []
+
+    # --- life cycle ---------------------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Load the model, start and warm the workers (blocking; seconds with processes)."""
+        with self._lock:
+            if self._started:
+                return
+            self._started = True
+        s = self.settings
+        if self.pipeline.has_model:
+            # the first model worker is the shared pipeline; each further one gets its own session
+            self._model_pipelines = [self.pipeline] + [Pipeline(self.pipeline.settings)
+                                                       for _ in range(s.inference_workers - 1)]  # fmt: skip
+            for p in self._model_pipelines:
+                _warm_model(p)
+        self.pipeline.template  # noqa: B018 - finish() needs it
+        self._executor = self._make_executor()
+        self._warm_workers()
+        self._threads = [threading.Thread(target=self._coordinate, name="speechmesh-coordinator", daemon=True)]
+        for i, p in enumerate(self._model_pipelines or [self.pipeline]):
+            self._threads.append(threading.Thread(target=self._infer_loop, args=(p,), name=f"speechmesh-model-{i}",
+                                                  daemon=True))  # fmt: skip
+        for t in self._threads:
+            t.start()
+        self._up = True
+        log.info("worker pool up: %d %s workers, %d model workers, batches of up to %d within %.0f ms",
+                 s.workers, s.prepare_mode, len(self._threads) - 1, s.max_batch_size, s.max_batch_wait * 1e3)  # fmt: skip
+
+    def _make_executor(self) -> Executor:
+        s = self.settings
+        if s.prepare_mode == "thread":
+            return ThreadPoolExecutor(s.workers, thread_name_prefix="speechmesh-prepare")
+        # forkserver: workers fork from a clean single-threaded server that has imported the heavy modules once,
+        # rather than from this process (threads, ONNX Runtime and OpenMP pools do not survive fork safely).
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(["speechmesh.pipeline", "speechmesh.exporters", "speechmesh.server.preload"])
+        return ProcessPoolExecutor(s.workers, mp_context=ctx, initializer=_init_process,
+                                   initargs=(self.pipeline.settings, s.warmup, s.torch_threads))  # fmt: skip
+
+    def _warm_workers(self) -> None:
+        assert self._executor is not None
+        s = self.settings
+        if s.prepare_mode == "thread":
+            if s.warmup:  # pocketsphinx decoders are per thread: warm every worker thread
+                barrier = threading.Barrier(s.workers)
+
+                def warm() -> None:
+                    warm_up(self.pipeline)
+                    barrier.wait(timeout=300)
+
+                for f in [self._executor.submit(warm) for _ in range(s.workers)]:
+                    f.result()
+            return
+        seen: set[int] = set()
+        for _ in range(20):  # start every process; each warms itself up in its initializer
+            seen.update(f.result() for f in [self._executor.submit(_process_pid) for _ in range(s.workers)])
+            if len(seen) >= s.workers:
+                break
+
+    @property
+    def ready(self) -> bool:
+        return self._up and not self._closed and all(t.is_alive() for t in self._threads)
+
+    def close(self, timeout: float | None = 30.0) -> None:
+        """Stop admitting requests, finish those in flight (up to ``timeout`` s), then stop the workers."""
+        with self._lock:
+            self._closed = True
+            end = None if timeout is None else time.monotonic() + timeout
+            while self._jobs or self._encodes:
+                left = None if end is None else end - time.monotonic()
+                if left is not None and left <= 0:
+                    break
+                self._idle.wait(left)
+            leftover = list(self._jobs)
+        for job in leftover:
+            self._fail(job, PoolClosedError("the server shut down before this request finished; send it again."))
+        self._events.put(None)
+        with self._batch_cond:
+            self._stopping = True
+            self._batch_cond.notify_all()
+        for t in self._threads:
+            t.join(timeout=10)
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+
+    async def aclose(self, timeout: float | None = 30.0) -> None:
+        await asyncio.to_thread(self.close, timeout)
+
+    # --- submitting ---------------------------------------------------------------------------------------------
+
+    def submit_future(self, request: AnimateRequest, deadline: float | None = None) -> Future:
+        """Admit a request; ``deadline`` is a time.monotonic() value (default: now + request_timeout)."""
+        if deadline is None:
+            deadline = time.monotonic() + self.settings.request_timeout
+        with self._lock:
+            if self._closed or not self._started:
+                self.stats.rejected += 1
+                raise PoolClosedError("the server is shutting down or not started; send the request again later.")
+            if len(self._jobs) >= self.settings.queue_length:
+                self.stats.rejected += 1
+                retry = self._retry_after()
+                raise QueueFullError(
+                    f"the server is busy ({len(self._jobs)} requests queued, the limit); retry in {retry} s.", retry
+                )
+            job = _Job(request, deadline)
+            self._jobs.add(job)
+            self.stats.submitted += 1
+        job.add_done_callback(self._job_done)
+        self._events.put(job)
+        return job
+
+    async def submit(self, request: AnimateRequest, deadline: float | None = None) -> Animation:
+        """Run a request through the pool; cancelling the awaiting task drops the request's queued work."""
+        job = self.submit_future(request, deadline)
+        assert isinstance(job, _Job)
+        waiter = asyncio.wrap_future(job)
+        try:
+            # shield: our own handlers below cancel the job, so that they can say why
+            return await asyncio.wait_for(asyncio.shield(waiter), max(0.0, job.deadline - time.monotonic()))
+        except asyncio.TimeoutError:
+            if job.done() and not job.cancelled():
+                return job.result()
+            self.drop(job, "timeout")
+            raise self._timeout_error(job) from None
+        except asyncio.CancelledError:
+            self.drop(job, "cancelled")
+            raise
+
+    def run(self, request: AnimateRequest, timeout: float | None = None) -> Animation:
+        """Blocking submit for threaded front ends."""
+        deadline = time.monotonic() + (self.settings.request_timeout if timeout is None else timeout)
+        job = self.submit_future(request, deadline)
+        assert isinstance(job, _Job)
+        try:
+            return job.result(timeout=max(0.0, deadline - time.monotonic()))
+        except TimeoutError:
+            self.drop(job, "timeout")
+            raise self._timeout_error(job) from None
+
+    def drop(self, job: Future, reason: str) -> None:
+        """Cancel a request's remaining work (it is skipped in whatever queue it waits in)."""
+        assert isinstance(job, _Job)
+        job.cancel()
+        with self._lock:
+            if job.cancelled() and job.drop_reason is None:
+                job.drop_reason = reason
+                self.stats.dropped[reason] += 1
+        if job.drop_reason == reason:
+            self.observer.dropped(reason)
+
+    async def encode(self, animation: Animation, format: str, content: str = "all") -> Encoded:
+        """Encode on a preprocessing worker (never in the event loop's thread)."""
+        return await asyncio.wrap_future(self.encode_future(animation, format, content))
+
+    def encode_future(self, animation: Animation, format: str, content: str = "all") -> Future:
+        assert self._executor is not None, "start the pool first"
+        t0 = time.perf_counter()
+        try:
+            if isinstance(self._executor, ProcessPoolExecutor) and animation.template is self.pipeline.template:
+                payload = {f.name: getattr(animation, f.name) for f in fields(Animation) if f.name != "template"}
+                fut = self._executor.submit(_encode_in_process, payload, format, content)
+            else:
+                fut = self._executor.submit(encode, animation, format, content)
+        except (BrokenProcessPool, RuntimeError) as exc:  # shut down, or a worker died
+            raise PoolClosedError(f"the encoder is not available ({exc}); send the request again.") from None
+        with self._lock:
+            self._encodes.add(fut)
+
+        def done(f: Future) -> None:
+            with self._lock:
+                self._encodes.discard(f)
+                self._idle.notify_all()
+            if not f.cancelled() and f.exception() is None:
+                self.observer.stage("encode", time.perf_counter() - t0)
+
+        fut.add_done_callback(done)
+        return fut
+
+    # --- what is going on ---------------------------------------------------------------------------------------
+
+    def depths(self) -> dict[str, int]:
+        """Requests waiting for a preprocessing worker, on one, waiting for the model, and held in all."""
+        waiting = sum(1 for j in list(self._waiting) if not j.done())
+        with self._batch_cond:
+            batch = sum(1 for j in self._batch_queue if not j.done())
+        return {
+            "prepare_queue": waiting,
+            "preparing": self._preparing,
+            "batch_queue": batch,
+            "pending": len(self._jobs),
+        }
+
+    def _retry_after(self) -> int:
+        per_worker = self._service_ema * len(self._jobs) / max(1, self.settings.workers)
+        return int(min(60, max(1, math.ceil(per_worker))))
+
+    def _timeout_error(self, job: _Job) -> RequestTimeoutError:
+        waited = time.monotonic() - job.submitted
+        return RequestTimeoutError(
+            f"the request did not finish within its deadline ({waited:.2f} s); send shorter audio, retry when the "
+            "server is less busy, or allow more time."
+        )
+
+    # --- stage bookkeeping --------------------------------------------------------------------------------------
+
+    def _job_done(self, job: Future) -> None:
+        assert isinstance(job, _Job)
+        ok = not job.cancelled() and job.exception() is None
+        with self._lock:
+            self._jobs.discard(job)
+            if ok:
+                self.stats.completed += 1
+                self._service_ema = 0.8 * self._service_ema + 0.2 * (time.monotonic() - job.submitted)
+            elif not job.cancelled():
+                self.stats.failed += 1
+            self._idle.notify_all()
+        job.prepared = None
+
+    def _live(self, job: _Job, stage: str) -> bool:
+        """Whether a job should still run ``stage``; fails it when its deadline has passed."""
+        if not job.done() and time.monotonic() > job.deadline:
+            self._fail(job, self._timeout_error(job))
+            with self._lock:
+                if job.drop_reason is None:
+                    job.drop_reason = "timeout"
+                    self.stats.dropped["timeout"] += 1
+            self.observer.dropped("timeout")
+        if job.done():
+            with self._lock:
+                self.stats.skipped[stage] += 1
+            self.observer.skipped(stage)
+            return False
+        return True
+
+    @staticmethod
+    def _fail(job: _Job, exc: BaseException) -> None:
+        with contextlib.suppress(InvalidStateError):  # cancelled or timed out meanwhile
+            job.set_exception(exc)
+
+    def _complete(self, job: _Job, animation: Animation) -> None:
+        timings = animation.metadata.get("timings", {})
+        for name, seconds in timings.items():
+            if name != "batch_size":
+                self.observer.stage(name, float(seconds))
+        self.observer.completed(animation.duration)
+        with contextlib.suppress(InvalidStateError):
+            job.set_result(animation)
+
+    # --- stage 1: the coordinator -------------------------------------------------------------------------------
+
+    def _coordinate(self) -> None:
+        """Own the preprocessing queue: dispatch in order to free workers, collect results, hand on to the model."""
+        while True:
+            event = self._events.get()
+            if event is None:
+                return
+            if isinstance(event, _Job):
+                self._waiting.append(event)
+            else:
+                self._preparing -= 1
+                self._on_prepared(*event)
+            self._dispatch()
+
+    def _dispatch(self) -> None:
+        assert self._executor is not None
+        while self._waiting and self._preparing < self.settings.workers:
+            job = self._waiting.popleft()
+            if not self._live(job, "prepare"):
+                continue
+            job.dispatched = time.monotonic()
+            executor = self._executor
+            try:
+                if isinstance(executor, ProcessPoolExecutor):
+                    fut = executor.submit(_prepare_in_process, job.request)
+                else:
+                    fut = executor.submit(prepare_one, self.pipeline, job.request)
+            except (BrokenProcessPool, RuntimeError) as exc:
+                self._fail(job, WorkerCrashedError(f"a preprocessing worker failed ({exc}); send the request again."))
+                continue
+            self._preparing += 1
+            fut.add_done_callback(lambda f, job=job, ex=executor: self._events.put((job, f, ex)))
+
+    def _on_prepared(self, job: _Job, fut: Future, executor: Executor) -> None:
+        try:
+            prepared, output = fut.result()
+        except SpeechmeshError as exc:
+            self._fail(job, exc)
+            return
+        except BrokenProcessPool as exc:
+            self._fail(job, WorkerCrashedError(f"a preprocessing worker died ({exc}); send the request again."))
+            if executor is self._executor and not self._closed:
+                log.error("a preprocessing process died; starting new ones")
+                self._executor = self._make_executor()
+            return
+        except BaseException as exc:  # a bug: the front end answers 500 with the request id
+            log.exception("preprocessing failed")
+            self._fail(job, exc)
+            return
+        with self._lock:
+            self.stats.prepared += 1
+        prepared.timings["queue"] = job.dispatched - job.submitted
+        if not self._live(job, "model"):
+            return
+        if output is not None:  # procedural: already computed on the worker
+            self._finish(self.pipeline, job, prepared, output)
+            return
+        job.prepared = prepared
+        job.batched = time.monotonic()
+        with self._batch_cond:
+            self._batch_queue.append(job)
+            self._batch_cond.notify()
+
+    def _finish(self, pipeline: Pipeline, job: _Job, prepared: Prepared, output: np.ndarray) -> None:
+        try:
+            animation = pipeline.finish(prepared, output)
+        except BaseException as exc:
+            log.exception("finishing failed")
+            self._fail(job, exc)
+            return
+        self._complete(job, animation)
+
+    # --- stage 2: the dynamic batcher ---------------------------------------------------------------------------
+
+    def _next_batch(self) -> list[_Job] | None:
+        s = self.settings
+        with self._batch_cond:
+            while True:
+                while self._batch_queue and not self._live(self._batch_queue[0], "model"):
+                    self._batch_queue.popleft()
+                if self._batch_queue:
+                    left = self._batch_queue[0].batched + s.max_batch_wait - time.monotonic()
+                    if len(self._batch_queue) >= s.max_batch_size or left <= 0 or self._stopping:
+                        batch: list[_Job] = []
+                        while self._batch_queue and len(batch) < s.max_batch_size:
+                            job = self._batch_queue.popleft()
+                            if self._live(job, "model"):
+                                batch.append(job)
+                        if batch:
+                            return batch
+                        continue
+                    self._batch_cond.wait(left)
+                elif self._stopping:
+                    return None
+                else:
+                    self._batch_cond.wait()
+
+    def _infer_loop(self, pipeline: Pipeline) -> None:
+        while (batch := self._next_batch()) is not None:
+            started = time.monotonic()
+            prepared = [job.prepared for job in batch]
+            for job, p in zip(batch, prepared, strict=True):
+                assert p is not None
+                p.timings["batch_wait"] = started - job.batched
+            t0 = time.perf_counter()
+            try:
+                outputs = pipeline.infer(prepared)  # type: ignore[arg-type]
+            except BaseException as exc:
+                log.exception("the model failed on a batch of %d", len(batch))
+                for job in batch:
+                    self._fail(job, exc)
+                continue
+            seconds = time.perf_counter() - t0
+            with self._lock:
+                self.stats.batches += 1
+                self.stats.batched_items += len(batch)
+                self.stats.batch_sizes[len(batch)] += 1
+            self.observer.batch(len(batch), seconds)
+            for job, p, out in zip(batch, prepared, outputs, strict=True):
+                self._finish(pipeline, job, p, out)  # type: ignore[arg-type]

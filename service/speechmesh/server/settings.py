@@ -1,0 +1,96 @@
+"""Server settings from flags and ``SPEECHMESH_*`` environment variables (pydantic-settings).
+
+Lists (``SPEECHMESH_API_KEYS``, ``SPEECHMESH_CORS_ORIGINS``) may be JSON or comma-separated. Flags given to
+``speechmesh serve`` override the environment.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from ..audio import DEFAULT_MAX_SECONDS
+
+
+def default_workers() -> int:
+    return max(1, os.cpu_count() or 1)
+
+
+class ServerSettings(BaseSettings):
+    """Everything ``speechmesh serve`` can be told; each field is also ``SPEECHMESH_<NAME>``."""
+
+    model_config = SettingsConfigDict(env_prefix="SPEECHMESH_", extra="ignore")
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    grpc_port: int = Field(50051, ge=0, le=65535, description="served once the gRPC front end lands")
+
+    # --- the pipeline ---
+    model_dir: Path | None = Field(None, description="model directory; default: the bundled model")
+    backend: Literal["model", "procedural"] = Field("model", description="backend of requests that name none")
+    engine: Literal["onnx", "torch"] = "onnx"
+    max_audio_seconds: float = Field(DEFAULT_MAX_SECONDS, gt=0)
+    max_upload_bytes: int = Field(32 * 1024 * 1024, gt=0, description="audio file size limit (413 above it)")
+
+    # --- the worker pool ---
+    workers: int = Field(default_factory=default_workers, ge=1, description="parallel preprocessing workers")
+    prepare_mode: Literal["process", "thread"] = Field(
+        "process",
+        description="processes: pocketsphinx holds the GIL while it aligns, so threads neither scale nor keep "
+        "the event loop free; threads start instantly (tests, debugging)",
+    )
+    inference_workers: int = Field(1, ge=1, description="model workers, each with its own ONNX Runtime session")
+    threads_per_worker: int = Field(1, ge=1, description="ONNX Runtime intra-op threads per model worker")
+    max_batch_size: int = Field(8, ge=1)
+    max_batch_wait: float = Field(0.005, ge=0, description="seconds a batch waits for more requests")
+    queue_length: int = Field(64, ge=1, description="requests held at once; one more gets 503")
+    request_timeout: float = Field(60.0, gt=0, description="seconds before a request gets 504")
+    warmup: bool = Field(True, description="run one short request through every stage at startup")
+    graceful_shutdown_seconds: float = Field(30.0, ge=0)
+
+    # --- access ---
+    cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    api_keys: Annotated[list[SecretStr], NoDecode] = Field(
+        default_factory=list, description="bearer keys; when set, every route but /healthz and /readyz needs one"
+    )
+
+    @field_validator("cors_origins", "api_keys", mode="before")
+    @classmethod
+    def _split_list(cls, value: object) -> object:
+        if isinstance(value, str):
+            text = value.strip()
+            if text.startswith("["):
+                import json
+
+                return json.loads(text)
+            return [part.strip() for part in text.split(",") if part.strip()]
+        return value
+
+    def pipeline_settings(self):
+        from ..pipeline import PipelineSettings
+
+        return PipelineSettings(
+            model_dir=self.model_dir,
+            engine=self.engine,
+            threads=self.threads_per_worker,
+            max_audio_seconds=self.max_audio_seconds,
+            default_backend=self.backend,
+        )
+
+    def pool_settings(self):
+        from .pool import PoolSettings
+
+        return PoolSettings(
+            workers=self.workers,
+            prepare_mode=self.prepare_mode,
+            inference_workers=self.inference_workers,
+            max_batch_size=self.max_batch_size,
+            max_batch_wait=self.max_batch_wait,
+            queue_length=self.queue_length,
+            request_timeout=self.request_timeout,
+            warmup=self.warmup,
+        )

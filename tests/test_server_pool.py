@@ -1,0 +1,195 @@
+"""The worker pool: batching parity, concurrency, backpressure, deadlines, drops and graceful close."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import httpx2 as httpx
+import numpy as np
+import pytest
+from starlette.testclient import TestClient
+
+from speechmesh.exporters.arrays import decode_npy
+from speechmesh.pipeline import AnimateRequest, Pipeline, PipelineSettings
+from speechmesh.server.app import create_app
+from speechmesh.server.pool import PoolClosedError, PoolSettings, QueueFullError, RequestTimeoutError, WorkerPool
+from test_server_support import STYLES, server_settings, shared_model_dir, speech_clips
+
+CLIPS = speech_clips()
+NO_MODEL = Path("/nonexistent/speechmesh-no-model")  # procedural only, and nothing to load
+SHORT = CLIPS[:4]  # 1.1 to 3.0 s
+
+
+@pytest.fixture(scope="module")
+def reference() -> Pipeline:
+    """The unbatched, in-process pipeline every pooled result must equal."""
+    return Pipeline(PipelineSettings(model_dir=shared_model_dir()))
+
+
+def request_for(clip, style: str | None = None, **kw) -> AnimateRequest:
+    path, text, _ = clip
+    return AnimateRequest(audio=path.read_bytes(), text=text, style=style, **kw)
+
+
+def thread_pool(**kw) -> WorkerPool:
+    settings = PoolSettings(**{"workers": 2, "prepare_mode": "thread", "warmup": False, **kw})
+    pool = WorkerPool(PipelineSettings(model_dir=shared_model_dir()), settings)
+    pool.start()
+    return pool
+
+
+# --- batching ---------------------------------------------------------------------------------------------------
+
+
+def test_a_batch_of_different_lengths_equals_each_request_alone(reference):
+    pool = thread_pool(max_batch_size=4, max_batch_wait=5.0)  # the batch closes when full, not after the wait
+    try:
+        requests = [request_for(c, STYLES[i % 2]) for i, c in enumerate(SHORT)]
+
+        async def all_at_once():
+            return await asyncio.gather(*(pool.submit(r) for r in requests))
+
+        results = asyncio.run(all_at_once())
+        assert pool.stats.batch_sizes == {4: 1}
+        for request, animation in zip(requests, results, strict=True):
+            alone = reference.run(request)
+            assert animation.weights.shape == alone.weights.shape
+            assert np.abs(animation.weights - alone.weights).max() <= 1e-5
+            assert animation.metadata["timings"]["batch_size"] == 4
+    finally:
+        pool.close()
+
+
+def test_sixteen_simultaneous_http_requests_batch_and_equal_their_sequential_runs(reference):
+    """The default configuration: preprocessing in worker processes, the model batched in this one."""
+    settings = server_settings(prepare_mode="process", max_batch_size=8, max_batch_wait=0.25)
+    cases = [(clip, style) for clip in SHORT for style in STYLES]  # 8 distinct requests, each sent twice
+    with TestClient(create_app(settings)) as client:
+
+        def call(case):
+            (path, text, _), style = case
+            r = client.post("/v1/animate", files={"audio": (path.name, path.read_bytes())},
+                            data={"text": text, "style": style, "format": "npy", "content": "weights"})  # fmt: skip
+            assert r.status_code == 200, r.text
+            return decode_npy(r.content)
+
+        with ThreadPoolExecutor(16) as ex:
+            results = list(ex.map(call, cases * 2))
+        stats = client.app.state.pool.stats
+    assert stats.completed == 16 and stats.batched_items == 16
+    assert stats.mean_batch_size > 1, stats.batch_sizes
+    for (clip, style), first, second in zip(cases, results[:8], results[8:], strict=True):
+        sequential = reference.run(request_for(clip, style)).weights
+        for weights in (first, second):
+            assert weights.shape == sequential.shape
+            assert np.abs(weights - sequential).max() <= 1e-5
+
+
+# --- backpressure, deadlines, drops -------------------------------------------------------------------------------
+
+
+def test_a_full_queue_refuses_with_retry_after():
+    pool = thread_pool(queue_length=2, workers=1)
+    try:
+
+        async def burst():
+            return await asyncio.gather(*(pool.submit(request_for(SHORT[0])) for _ in range(4)),
+                                        return_exceptions=True)  # fmt: skip
+
+        results = asyncio.run(burst())
+        refused = [r for r in results if isinstance(r, QueueFullError)]
+        assert len(refused) == 2 and all(r.retry_after >= 1 for r in refused)
+        assert "retry in" in refused[0].detail
+        assert sum(1 for r in results if not isinstance(r, Exception)) == 2
+        assert pool.stats.rejected == 2
+    finally:
+        pool.close()
+
+
+def test_http_503_with_retry_after_when_the_queue_is_full():
+    app = create_app(server_settings(model_dir=NO_MODEL, backend="procedural", queue_length=1, workers=1))
+    path, text, _ = SHORT[1]
+
+    async def three_at_once():
+        pool = app.state.pool
+        await asyncio.to_thread(pool.start)
+        try:
+            async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://127.0.0.1") as c:
+                return await asyncio.gather(*(c.post("/v1/animate", files={"audio": path.read_bytes()},
+                                                     data={"text": text, "format": "json"}) for _ in range(3)))  # fmt: skip
+        finally:
+            await pool.aclose()
+
+    responses = asyncio.run(three_at_once())
+    assert sorted(r.status_code for r in responses) == [200, 503, 503]
+    busy = next(r for r in responses if r.status_code == 503)
+    assert busy.headers["content-type"] == "application/problem+json" and busy.json()["kind"] == "queue-full"
+    assert int(busy.headers["retry-after"]) >= 1
+
+
+def test_a_deadline_gives_504_and_the_work_is_dropped():
+    app = create_app(server_settings(model_dir=NO_MODEL, backend="procedural", request_timeout=0.001))
+    path, text, _ = SHORT[0]
+    with TestClient(app) as client:
+        r = client.post("/v1/animate", files={"audio": path.read_bytes()}, data={"text": text})
+        assert r.status_code == 504 and r.json()["kind"] == "timeout"
+        assert "deadline" in r.json()["detail"]
+        stats = app.state.pool.stats
+        end = time.monotonic() + 30
+        while not stats.skipped and time.monotonic() < end:  # its preprocessing finishes, then it goes no further
+            time.sleep(0.02)
+        assert stats.dropped == {"timeout": 1} and stats.completed == 0
+        assert sum(stats.skipped.values()) == 1
+        assert 'speechmesh_dropped_requests_total{reason="timeout"} 1.0' in client.get("/metrics").text
+
+
+def test_queued_work_of_a_request_that_timed_out_or_was_cancelled_never_runs():
+    pool = thread_pool(workers=1)
+    try:
+
+        async def scenario():
+            first = asyncio.ensure_future(pool.submit(request_for(CLIPS[-1])))  # occupies the only worker
+            late = asyncio.ensure_future(pool.submit(request_for(SHORT[0]), deadline=time.monotonic() + 0.05))
+            cancelled = [asyncio.ensure_future(pool.submit(request_for(c))) for c in SHORT[1:]]
+            while pool.depths()["prepare_queue"] < 4:
+                await asyncio.sleep(0.001)
+            for task in cancelled:
+                task.cancel()
+            with pytest.raises(RequestTimeoutError):
+                await late
+            return await first
+
+        animation = asyncio.run(scenario())
+        assert animation.n_frames == round(CLIPS[-1][2] * 25)
+        stats = pool.stats
+        assert stats.dropped == {"timeout": 1, "cancelled": 3}
+        assert stats.prepared == 1 and stats.skipped["prepare"] == 4
+        assert pool.depths()["pending"] == 0
+    finally:
+        pool.close()
+
+
+def test_close_finishes_in_flight_requests_then_refuses_new_ones():
+    pool = thread_pool()
+    futures = [pool.submit_future(request_for(c)) for c in SHORT]
+    blocking: list = []
+    t = threading.Thread(target=lambda: blocking.append(pool.run(request_for(SHORT[0]), timeout=60)))
+    t.start()
+    while pool.depths()["pending"] < len(futures) + 1:
+        time.sleep(0.001)
+    pool.close(timeout=60)
+    t.join()
+    assert all(f.result().n_frames > 0 for f in futures) and blocking[0].n_frames > 0
+    with pytest.raises(PoolClosedError):
+        pool.submit_future(request_for(SHORT[0]))
+    assert not pool.ready
+
+
+def test_pool_errors_carry_statuses_for_both_front_ends():
+    assert (QueueFullError("x").http_status, QueueFullError("x").grpc_code) == (503, "RESOURCE_EXHAUSTED")
+    assert (RequestTimeoutError("x").http_status, RequestTimeoutError("x").grpc_code) == (504, "DEADLINE_EXCEEDED")
+    assert (PoolClosedError("x").http_status, PoolClosedError("x").grpc_code) == (503, "UNAVAILABLE")

@@ -1,0 +1,68 @@
+"""Shared helpers for the server tests: a model directory with the paper's dimensions, the real clips."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+SPEECH = Path(__file__).resolve().parents[1].parent / "shared" / "speech"
+STYLES = ["calm", "lively"]
+
+
+def speech_clips() -> list[tuple[Path, str, float]]:
+    """(path, transcript, duration in seconds from the file itself) of every real clip, shortest first."""
+    import soundfile as sf
+
+    with open(SPEECH / "manifest.tsv") as f:
+        rows = list(csv.DictReader(f, delimiter="\t"))
+    clips = [(SPEECH / r["file"], r["transcript"], sf.info(str(SPEECH / r["file"])).duration) for r in rows]
+    return sorted(clips, key=lambda c: c[2])
+
+
+def make_model_dir(path: Path, seed: int = 0) -> Path:
+    """An untrained network with the paper's dimensions in ARKit weight space, exported to ONNX.
+
+    The server is what is under test, not the model's quality: its cost and shapes are the real model's.
+    """
+    import torch
+
+    from speechmesh.face.arkit import ARKIT_BLENDSHAPES
+    from speechmesh.model import JointAudioTextModel, ModelConfig
+    from speechmesh.modeldir import ModelCard, save_model_dir
+    from speechmesh.onnx_export import export_onnx
+
+    torch.manual_seed(seed)
+    cfg = ModelConfig(n_styles=len(STYLES), output_dim=len(ARKIT_BLENDSHAPES))
+    model = JointAudioTextModel(cfg)
+    model.set_mel_statistics(torch.full((128,), -45.0), torch.full((128,), 20.0))
+    card = ModelCard(id="server-test", config=cfg, fps=25.0, output_space="weights",
+                     basis_names=list(ARKIT_BLENDSHAPES), styles=list(STYLES))  # fmt: skip
+    save_model_dir(path, model, card)
+    export_onnx(path)
+    return path
+
+
+_MODEL_DIR: Path | None = None
+
+
+def shared_model_dir() -> Path:
+    """One model directory per test process (building and exporting it takes a few seconds)."""
+    global _MODEL_DIR
+    if _MODEL_DIR is None:
+        import atexit
+        import shutil
+        import tempfile
+
+        root = Path(tempfile.mkdtemp(prefix="speechmesh-server-test-"))
+        atexit.register(shutil.rmtree, root, True)
+        _MODEL_DIR = make_model_dir(root / "model")
+    return _MODEL_DIR
+
+
+def server_settings(**overrides):
+    """Server settings for tests: threads (instant start), the shared model, no environment surprises."""
+    from speechmesh.server.settings import ServerSettings
+
+    base = {"model_dir": shared_model_dir(), "prepare_mode": "thread", "workers": 2, "warmup": False,
+            "api_keys": [], "cors_origins": []}  # fmt: skip
+    return ServerSettings(**{**base, **overrides})
