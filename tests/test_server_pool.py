@@ -46,7 +46,8 @@ def thread_pool(**kw) -> WorkerPool:
 
 
 def test_a_batch_of_different_lengths_equals_each_request_alone(reference):
-    pool = thread_pool(max_batch_size=4, max_batch_wait=5.0)  # the batch closes when full, not after the wait
+    # padding allowed: 1.1 to 3.3 s in one batch; it closes when full, not after the wait
+    pool = thread_pool(max_batch_size=4, max_batch_wait=5.0, max_batch_padding=1.0)
     try:
         requests = [request_for(c, STYLES[i % 2]) for i, c in enumerate(SHORT)]
 
@@ -193,3 +194,20 @@ def test_pool_errors_carry_statuses_for_both_front_ends():
     assert (QueueFullError("x").http_status, QueueFullError("x").grpc_code) == (503, "RESOURCE_EXHAUSTED")
     assert (RequestTimeoutError("x").http_status, RequestTimeoutError("x").grpc_code) == (504, "DEADLINE_EXCEEDED")
     assert (PoolClosedError("x").http_status, PoolClosedError("x").grpc_code) == (503, "UNAVAILABLE")
+
+
+def test_batches_group_requests_of_similar_length():
+    from speechmesh.server.pool import pick_batch
+
+    # the oldest (index 0) always goes; the others join nearest its length first, while padding stays ≤ 20 %
+    assert pick_batch([100, 30, 95, 110, 102], 8, 0.2) == [0, 2, 3, 4]
+    assert pick_batch([100, 30, 95, 110, 102], 2, 0.2) == [0, 4]
+    assert pick_batch([30, 100, 95], 8, 0.2) == [0]
+    assert pick_batch([30, 100, 95], 8, 1.0) == [0, 1, 2]  # padding is free: one batch
+    assert pick_batch([50], 8, 0.0) == [0]
+    lengths = [27, 70, 75, 82, 133, 150, 165, 177]
+    for size in (2, 4, 8):
+        picked = pick_batch(lengths, size, 0.2)
+        real = sum(lengths[i] for i in picked)
+        assert picked[0] == 0 and len(picked) <= size
+        assert 1 - real / (len(picked) * max(lengths[i] for i in picked)) <= 0.2

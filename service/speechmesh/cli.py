@@ -237,6 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads-per-worker", type=int, help="ONNX Runtime threads per model worker")
     p.add_argument("--max-batch-size", type=int)
     p.add_argument("--max-batch-wait", type=float, help="seconds a batch waits for more requests")
+    p.add_argument("--max-batch-padding", type=float, help="most of a batch's frames that may be padding (0-1)")
     p.add_argument("--queue-length", type=int, help="requests held at once; one more gets 503")
     p.add_argument("--request-timeout", type=float, help="seconds before a request gets 504")
     p.add_argument("--max-audio-seconds", type=float)

@@ -31,6 +31,7 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from starlette.datastructures import MutableHeaders, UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 from ..animation import Animation
 from ..errors import SpeechmeshError, UnknownStyleError
@@ -287,10 +288,6 @@ async def _until_disconnected(receive) -> None:
         pass
 
 
-class ClientDisconnected(Exception):
-    pass
-
-
 async def _unless_disconnected(work, request: Request):
     """Await ``work`` unless the client goes away first; then cancel it, which drops its queued stages."""
     task = asyncio.ensure_future(work)
@@ -307,7 +304,7 @@ async def _unless_disconnected(work, request: Request):
     task.cancel()
     with contextlib.suppress(asyncio.CancelledError, SpeechmeshError):
         await task
-    raise ClientDisconnected
+    raise ClientDisconnect
 
 
 # --- the response -----------------------------------------------------------------------------------------------
@@ -422,6 +419,8 @@ class ServiceMiddleware:
                 await response(scope, receive, send_with_id)
                 return
             await self.app(scope, receive, send_with_id)
+        except ClientDisconnect:  # the client went away while uploading: nobody to answer
+            status = 499
         except Exception:
             log.exception("unhandled error in request %s", request_id)
             if not response_started:
@@ -501,8 +500,8 @@ def create_app(settings: ServerSettings | None = None, *, pool: WorkerPool | Non
         try:
             animation = await _unless_disconnected(pool.submit(job, time.monotonic() + settings.request_timeout),
                                                    request)  # fmt: skip
-        except ClientDisconnected:
-            return Response(status_code=499)  # nobody reads it; the metrics count it
+        except ClientDisconnect:
+            return Response(status_code=499)  # nginx's "client closed request": nobody reads it, the metrics count it
         except UnknownStyleError as exc:
             exc.valid = pool.pipeline.styles(backend)  # type: ignore[attr-defined]
             raise

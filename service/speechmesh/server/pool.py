@@ -8,8 +8,8 @@ A request goes through the pipeline's three stages:
    there; they have nothing to batch.
 2. the model, on ``inference_workers`` threads, each with its own ONNX Runtime session: a dynamic batcher takes
    the prepared requests that are waiting, up to ``max_batch_size`` and at most ``max_batch_wait`` seconds after
-   the oldest arrived, and runs them as one padded batch (the model masks the padding, so a batched result
-   equals the unbatched one; tests/test_model.py).
+   the oldest arrived, groups those of similar length (``pick_batch``) and runs them as one padded batch (the
+   model masks the padding, so a batched result equals the unbatched one; tests/test_model.py).
 3. ``finish`` (clip, blinks, the Animation), cheap, right after the batch.
 
 ``encode`` runs on the same preprocessing workers, so no CPU-heavy step runs in the caller's thread.
@@ -35,6 +35,7 @@ import os
 import queue
 import threading
 import time
+from collections.abc import Sequence
 from concurrent.futures import Executor, Future, InvalidStateError, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, fields, replace
@@ -90,6 +91,7 @@ class PoolSettings:
     inference_workers: int = 1  # model threads, each with its own ONNX Runtime session
     max_batch_size: int = 8
     max_batch_wait: float = 0.005  # seconds after the oldest waiting request
+    max_batch_padding: float = 0.2  # most of a batch's frames that may be padding (see pick_batch)
     queue_length: int = 64  # requests held at once (waiting or in any stage)
     request_timeout: float = 60.0  # seconds, when a submit names no deadline
     warmup: bool = True
@@ -142,6 +144,25 @@ class _Job(Future):
         self.prepared: Prepared | None = None
 
 
+def pick_batch(lengths: Sequence[int], max_size: int, max_padding: float) -> list[int]:
+    """Which waiting requests run together: the oldest (index 0) and those nearest its length, up to ``max_size``,
+    while padding stays at most ``max_padding`` of the batch's padded frames.
+
+    On a CPU the model's cost follows the padded frames (batch size × longest), and a batch of equal lengths is only
+    about 1.25× cheaper per item than one at a time (docs/benchmarks.md), so a batch of mixed lengths can cost more
+    than running them apart. With an accelerator, where padding is nearly free, set ``max_padding`` to 1.
+    """
+    chosen = [0]
+    for i in sorted(range(1, len(lengths)), key=lambda i: (abs(lengths[i] - lengths[0]), i)):
+        if len(chosen) >= max_size:
+            break
+        trial = [*chosen, i]
+        longest = max(lengths[j] for j in trial)
+        if 1.0 - sum(lengths[j] for j in trial) / (len(trial) * longest) <= max_padding:
+            chosen = trial
+    return sorted(chosen)
+
+
 # --- what runs on a preprocessing worker ----------------------------------------------------------------------
 
 _WORKER_PIPELINE: Pipeline | None = None  # in a worker process
@@ -181,6 +202,11 @@ def _encode_in_process(payload: dict[str, Any], fmt: str, content: str) -> Encod
     """Encode on a worker; the (large, identical) default template is the worker's own, not shipped."""
     assert _WORKER_PIPELINE is not None
     return encode(Animation(template=_WORKER_PIPELINE.template, **payload), fmt, content)
+
+
+def _light(fmt: str, content: str) -> bool:
+    """Outputs of the blendshape weights alone (T × K floats): cheaper to write than to ship to another process."""
+    return fmt == "json" or (fmt in ("npy", "f32") and content == "weights")
 
 
 def warm_up(pipeline: Pipeline) -> None:
@@ -240,6 +266,7 @@ class WorkerPool:
         self._stopping = False
         self._threads: list[threading.Thread] = []
         self._executor: Executor | None = None
+        self._light_encoder = ThreadPoolExecutor(1, thread_name_prefix="speechmesh-encode")
         self._model_pipelines: list[Pipeline] = []
 
     # --- life cycle ---------------------------------------------------------------------------------------------
@@ -326,6 +353,7 @@ class WorkerPool:
             t.join(timeout=10)
         if self._executor is not None:
             self._executor.shutdown(wait=True, cancel_futures=True)
+        self._light_encoder.shutdown(wait=True)
 
     async def aclose(self, timeout: float | None = 30.0) -> None:
         await asyncio.to_thread(self.close, timeout)
@@ -393,14 +421,16 @@ class WorkerPool:
             self.observer.dropped(reason)
 
     async def encode(self, animation: Animation, format: str, content: str = "all") -> Encoded:
-        """Encode on a preprocessing worker (never in the event loop's thread)."""
+        """Encode on a preprocessing worker, or for weights alone on a thread (never in the event loop's thread)."""
         return await asyncio.wrap_future(self.encode_future(animation, format, content))
 
     def encode_future(self, animation: Animation, format: str, content: str = "all") -> Future:
         assert self._executor is not None, "start the pool first"
         t0 = time.perf_counter()
         try:
-            if isinstance(self._executor, ProcessPoolExecutor) and animation.template is self.pipeline.template:
+            if _light(format, content):  # a few kB of weights: not worth waiting behind a preprocessing job
+                fut = self._light_encoder.submit(encode, animation, format, content)
+            elif isinstance(self._executor, ProcessPoolExecutor) and animation.template is self.pipeline.template:
                 payload = {f.name: getattr(animation, f.name) for f in fields(Animation) if f.name != "template"}
                 fut = self._executor.submit(_encode_in_process, payload, format, content)
             else:
@@ -574,14 +604,14 @@ class WorkerPool:
                 if self._batch_queue:
                     left = self._batch_queue[0].batched + s.max_batch_wait - time.monotonic()
                     if len(self._batch_queue) >= s.max_batch_size or left <= 0 or self._stopping:
-                        batch: list[_Job] = []
-                        while self._batch_queue and len(batch) < s.max_batch_size:
-                            job = self._batch_queue.popleft()
-                            if self._live(job, "model"):
-                                batch.append(job)
-                        if batch:
-                            return batch
-                        continue
+                        waiting = [job for job in self._batch_queue if self._live(job, "model")]
+                        if not waiting:
+                            self._batch_queue.clear()
+                            continue
+                        lengths = [job.prepared.features.n_frames for job in waiting]  # type: ignore[union-attr]
+                        picked = set(pick_batch(lengths, s.max_batch_size, s.max_batch_padding))
+                        self._batch_queue = collections.deque(j for i, j in enumerate(waiting) if i not in picked)
+                        return [waiting[i] for i in sorted(picked)]
                     self._batch_cond.wait(left)
                 elif self._stopping:
                     return None

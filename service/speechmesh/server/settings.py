@@ -47,6 +47,9 @@ class ServerSettings(BaseSettings):
     threads_per_worker: int = Field(1, ge=1, description="ONNX Runtime intra-op threads per model worker")
     max_batch_size: int = Field(8, ge=1)
     max_batch_wait: float = Field(0.005, ge=0, description="seconds a batch waits for more requests")
+    max_batch_padding: float = Field(
+        0.2, ge=0, le=1, description="most of a batch's frames that may be padding; 1 with an accelerator"
+    )
     queue_length: int = Field(64, ge=1, description="requests held at once; one more gets 503")
     request_timeout: float = Field(60.0, gt=0, description="seconds before a request gets 504")
     warmup: bool = Field(True, description="run one short request through every stage at startup")
@@ -90,6 +93,7 @@ class ServerSettings(BaseSettings):
             inference_workers=self.inference_workers,
             max_batch_size=self.max_batch_size,
             max_batch_wait=self.max_batch_wait,
+            max_batch_padding=self.max_batch_padding,
             queue_length=self.queue_length,
             request_timeout=self.request_timeout,
             warmup=self.warmup,
