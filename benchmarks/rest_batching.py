@@ -32,22 +32,27 @@ def run(pipeline, batches) -> tuple[float, int, float]:
     return seconds, sum(len(g) for g in batches), sum(p.audio.duration for g in batches for p in g)
 
 
-def scenario(pipeline, batches_of, seconds: float) -> tuple[float, float, float]:
-    """(items/s, audio s/s, mean batch size) over repeated rounds of ``batches_of()`` for about ``seconds``."""
-    total = items = audio = 0.0
-    n_batches = 0
-    while total < seconds or n_batches < 3:
-        batches = batches_of()
-        s, i, a = run(pipeline, batches)
-        total, items, audio, n_batches = total + s, items + i, audio + a, n_batches + len(batches)
-    return items / total, audio / total, items / n_batches
+def interleaved(pipeline, scenarios: dict, seconds: float, rounds: int = 6) -> dict[str, tuple[float, float]]:
+    """(items/s, mean batch size) of each scenario (name → a function giving a list of batches), measured in turns
+    so that a machine whose load drifts weighs on all of them alike."""
+    totals = {name: [0.0, 0, 0] for name in scenarios}  # seconds, items, batches
+    end = time.perf_counter() + seconds * len(scenarios)
+    done = 0
+    while time.perf_counter() < end or done < rounds:
+        for name, batches_of in scenarios.items():
+            batches = batches_of()
+            took, items, _ = run(pipeline, batches)
+            t = totals[name]
+            t[0], t[1], t[2] = t[0] + took, t[1] + items, t[2] + len(batches)
+        done += 1
+    return {name: (items / took, items / n) for name, (took, items, n) in totals.items()}
 
 
-def grouped(prepared, size: int, rounds: int = 4) -> list[list]:
-    """The server's batches of a queue of mixed clips: pick_batch by length, oldest first, until it is empty."""
+def grouped(prepared, size: int) -> list[list]:
+    """The server's batches of a queue of every clip in turn (twice or more): pick_batch by length, oldest first."""
     from speechmesh.server.pool import PoolSettings, pick_batch
 
-    queue = [prepared[i % len(prepared)] for i in range(size * rounds)]
+    queue = list(prepared) * max(2, -(-2 * size // len(prepared)))
     batches = []
     while queue:
         picked = pick_batch([p.features.n_frames for p in queue], size, PoolSettings().max_batch_padding)
@@ -77,21 +82,20 @@ def main() -> int:
             prepared = [pipeline.prepare(AnimateRequest(audio=p.read_bytes(), text=t)) for p, t, _ in clips()]
             middle = min(prepared, key=lambda p: abs(p.audio.duration - 4.0))
         run(pipeline, [[prepared[0]]] * 5)  # warm the session
-        base: dict[str, float] = {}
         for b in [int(x) for x in args.batch_sizes.split(",")]:
             fifo = itertools.cycle(prepared)
-            results = {
-                "equal": scenario(pipeline, lambda b=b, m=middle: [[m] * b] * 4, args.seconds),
-                "fifo": scenario(
-                    pipeline, lambda b=b, f=fifo: [[next(f) for _ in range(b)] for _ in range(4)], args.seconds
-                ),
-                "grouped": scenario(pipeline, lambda b=b, p=prepared: grouped(p, b), args.seconds),
-            }
-            for k, (ips, _, _) in results.items():
-                base.setdefault(k, ips)
-            rows.append((threads, b, {k: (ips, ips / base[k], mean) for k, (ips, _, mean) in results.items()}))
-            print(threads, b, {k: f"{v[0]:.1f}/s x{v[0] / base[k]:.2f} (mean batch {v[2]:.1f})"
-                               for k, v in results.items()}, flush=True)  # fmt: skip
+            r = interleaved(pipeline, {
+                "equal alone": lambda m=middle: [[m]] * 4,
+                "mixed alone": lambda p=prepared: [[x] for x in p],
+                "equal": lambda b=b, m=middle: [[m] * b] * 4,
+                "fifo": lambda b=b, f=fifo: [[next(f) for _ in range(b)] for _ in range(4)],
+                "grouped": lambda b=b, p=prepared: grouped(p, b),
+            }, args.seconds / 5)  # fmt: skip
+            ratios = {"equal": r["equal"][0] / r["equal alone"][0], "fifo": r["fifo"][0] / r["mixed alone"][0],
+                      "grouped": r["grouped"][0] / r["mixed alone"][0]}  # fmt: skip
+            rows.append((threads, b, {k: (r[k][0], ratios[k], r[k][1]) for k in ratios}))
+            print(threads, b, {k: f"{r[k][0]:.1f}/s x{x:.2f} (mean batch {r[k][1]:.1f})" for k, x in ratios.items()},
+                  flush=True)  # fmt: skip
     mean_audio = statistics.mean(p.audio.duration for p in prepared)
     lines = [
         f"## {TITLE}",
@@ -103,7 +107,8 @@ def main() -> int:
         "",
         f"Equal: {middle.audio.duration:.1f} s clips only (what batching itself gains); FIFO: the clips in turn, "
         "padded to the longest of each batch (a batcher blind to length); grouped: the server's batches "
-        "(`pool.pick_batch`, at most 20% padding) of a queue of the clips in turn. Items/s (× batch size 1).",
+        "(`pool.pick_batch`, at most 20% padding) of a queue of the clips in turn. Items/s, and in brackets × the same "
+        "clips one at a time, measured in turns with them.",
         "",
         "| ORT threads | max batch | equal | FIFO | grouped | grouped: mean batch |",
         "| ---: | ---: | ---: | ---: | ---: | ---: |",
