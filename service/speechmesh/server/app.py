@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 from fastapi import FastAPI, Query, Request
+from fastapi import Path as FastAPIPath
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
@@ -138,8 +139,20 @@ def _options_schema(model: type[BaseModel], audio: dict[str, Any]) -> dict[str, 
 
 MULTIPART_SCHEMA = _options_schema(AnimateOptions, {"type": "string", "format": "binary", "description":
                                    "the audio file: WAV, FLAC, OGG/Vorbis or Opus, MP3, AIFF; any rate, any channels"})  # fmt: skip
-for _field in ("words", "style"):  # multipart fields are text: JSON goes in as a string
-    MULTIPART_SCHEMA["properties"][_field] = {**MULTIPART_SCHEMA["properties"][_field], "anyOf": [{"type": "string"}]}
+
+
+def _as_form_field(prop: dict[str, Any]) -> dict[str, Any]:
+    """A multipart field is text (JSON goes in as a string) and never null."""
+    prop = {k: v for k, v in prop.items() if k != "anyOf" and not (k == "default" and v is None)}
+    if "type" not in prop:
+        prop["type"] = "string"
+    if not isinstance(prop.get("example", ""), str):
+        prop["example"] = json.dumps(prop["example"])
+    return prop
+
+
+MULTIPART_SCHEMA["properties"] = {k: v if k == "audio" else _as_form_field(v)
+                                  for k, v in MULTIPART_SCHEMA["properties"].items()}  # fmt: skip
 JSON_SCHEMA = _options_schema(AnimateJSON, AnimateJSON.model_json_schema()["properties"]["audio"])
 
 ANIMATE_BODY = {
@@ -575,7 +588,9 @@ def create_app(settings: ServerSettings | None = None, *, pool: WorkerPool | Non
 
     @app.get("/problems/{kind}", tags=["operations"], summary="What a problem type means",
              responses={404: _problem("no such problem type"), **COMMON_RESPONSES})  # fmt: skip
-    async def problem_doc(kind: str) -> JSONResponse:
+    async def problem_doc(
+        kind: str = FastAPIPath(..., description="a problem's kind", examples=["unknown-style"]),
+    ) -> JSONResponse:
         if kind not in KINDS:
             raise StarletteHTTPException(404, f"no problem type {kind!r}; the types are: {', '.join(KINDS)}.")
         status, title, description = KINDS[kind]
