@@ -48,7 +48,7 @@ test: deps
 	$(VENV)/bin/python -m pytest -q
 
 run: deps
-	$(VENV)/bin/speechmesh demo
+	$(VENV)/bin/speechmesh serve
 
 clean:
 	rm -rf $(VENV) .cache .pytest_cache
