@@ -27,6 +27,19 @@ def fmt(v: object, digits: int = 4) -> str:
     return f"{v:.{digits}f}" if isinstance(v, (int, float)) else "–"
 
 
+def missed_targets(real: dict | None, system: str = "default") -> list[str]:
+    """Limitation lines for every real-speech target the model misses."""
+    if not real or system not in real["summary"]:
+        return []
+    m = real["summary"][system]
+    return [
+        f"- Misses the real-speech target for {key.replace('_', ' ')}: {m[key]:.2f} against ≥ {goal} "
+        "(short lip closures are smoothed; the procedural backend closes them exactly)."
+        for key, goal in TARGETS.items()
+        if m[key] < goal
+    ]
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model", type=Path, required=True)
@@ -134,6 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         "## Limitations",
         "",
         "- Trained on synthetic speech and a teacher rig, not on captured faces; expressions are the teacher's.",
+        *missed_targets(real),
         "- English only. Blinks are not predicted (add them with `blinks`, a seeded post-process).",
         "- Upper-face motion comes from word sentiment and prosody as the teacher models them; sarcasm, context",
         "  beyond a sentence and non-verbal sounds are not understood.",
