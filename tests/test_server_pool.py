@@ -190,6 +190,16 @@ def test_close_finishes_in_flight_requests_then_refuses_new_ones():
     assert not pool.ready
 
 
+def test_a_closed_pool_starts_again_for_a_second_lifespan():
+    app = create_app(server_settings(model_dir=NO_MODEL))
+    clip = SHORT[0]
+    for _ in range(2):  # e.g. a schema loader's lifespan, then the server's own
+        with TestClient(app) as client:
+            response = client.post("/v1/animate", data={"text": clip[1], "format": "json", "backend": "procedural"},
+                                   files={"audio": (clip[0].name, clip[0].read_bytes(), "audio/wav")})  # fmt: skip
+            assert response.status_code == 200, response.text
+
+
 def test_pool_errors_carry_statuses_for_both_front_ends():
     assert (QueueFullError("x").http_status, QueueFullError("x").grpc_code) == (503, "RESOURCE_EXHAUSTED")
     assert (RequestTimeoutError("x").http_status, RequestTimeoutError("x").grpc_code) == (504, "DEADLINE_EXCEEDED")

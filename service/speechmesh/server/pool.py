@@ -274,8 +274,10 @@ class WorkerPool:
     def start(self) -> None:
         """Load the model, start and warm the workers (blocking; seconds with processes)."""
         with self._lock:
-            if self._started:
+            if self._started and not self._closed:
                 return
+            if self._closed:  # a second lifespan (a reload, a test harness) starts a closed pool afresh
+                self._reset_after_close()
             self._started = True
         s = self.settings
         if self.pipeline.has_model:
@@ -296,6 +298,18 @@ class WorkerPool:
         self._up = True
         log.info("worker pool up: %d %s workers, %d model workers, batches of up to %d within %.0f ms",
                  s.workers, s.prepare_mode, len(self._threads) - 1, s.max_batch_size, s.max_batch_wait * 1e3)  # fmt: skip
+
+    def _reset_after_close(self) -> None:
+        """Back to the state of a new pool (called with the lock held, after ``close`` stopped every thread)."""
+        self._closed = self._up = self._stopping = False
+        self._events = queue.Queue()
+        self._waiting.clear()
+        self._preparing = 0
+        self._batch_queue.clear()
+        self._threads = []
+        self._executor = None
+        self._light_encoder = ThreadPoolExecutor(1, thread_name_prefix="speechmesh-encode")
+        self._model_pipelines = []
 
     def _make_executor(self) -> Executor:
         s = self.settings
