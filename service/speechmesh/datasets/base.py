@@ -110,6 +110,21 @@ def n_frames_at(n_src: int, src_fps: float, dst_fps: float) -> int:
     return round(n_src / src_fps * dst_fps)
 
 
+def read_json_object(path: Path, example: str) -> dict:
+    """A JSON file holding one object (``{}`` when the file is absent); ``example`` shows a valid one."""
+    import json
+
+    if not path.is_file():
+        return {}
+    try:
+        value = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"{path} is not valid JSON ({exc}).") from None
+    if not isinstance(value, dict):
+        raise DatasetError(f"{path} must hold a JSON object like {example}.")
+    return value
+
+
 def read_npy_shape(path: Path) -> tuple[int, ...]:
     """The shape of a .npy file from its header, without reading the data."""
     try:

@@ -29,7 +29,6 @@ A wav without its npy is an error unless ``?missing=skip`` (FaceFormer's own loa
 
 from __future__ import annotations
 
-import json
 import pickle
 import re
 import statistics
@@ -40,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DatasetError
-from .base import Dataset, Example, parse_fps, parse_spec, read_npy_shape
+from .base import Dataset, Example, parse_fps, parse_spec, read_json_object, read_npy_shape
 
 BIWI_TRAIN_SUBJECTS = ("F2", "F3", "F4", "M3", "M4", "M5")
 BIWI_TEST_B_SUBJECTS = ("F1", "F5", "F6", "F7", "F8", "M1", "M2", "M6")
@@ -160,14 +159,7 @@ def load_faceformer(spec: str) -> Dataset:
 
 
 def _read_config(path: Path) -> dict:
-    if not path.is_file():
-        return {}
-    try:
-        config = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DatasetError(f"{path} is not valid JSON ({exc}).") from None
-    if not isinstance(config, dict):
-        raise DatasetError(f'{path} must hold a JSON object like {{"fps": 25}}.')
+    config = read_json_object(path, '{"fps": 25}')
     unknown = sorted(set(config) - set(OPTIONS))
     if unknown:
         raise DatasetError(f"{path} has unknown keys {unknown}; allowed: {', '.join(OPTIONS)}.")

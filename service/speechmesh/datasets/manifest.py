@@ -33,7 +33,7 @@ import numpy as np
 from ..errors import DatasetError, InvalidWordsError
 from ..face.arkit import ARKIT_BLENDSHAPES
 from ..words import Phone, Word, parse_words, phones_from_json, phones_to_json, words_to_json
-from .base import OUTPUT_SPACES, Dataset, Example, parse_fps, parse_spec, read_npy_shape
+from .base import OUTPUT_SPACES, Dataset, Example, parse_fps, parse_spec, read_json_object, read_npy_shape
 from .faceformer import read_index_file, read_templates_pickle
 
 MANIFEST_NAME = "manifest.jsonl"
@@ -126,13 +126,7 @@ def read_info(path: Path) -> dict:
     """dataset.json, validated; {} when there is none."""
     if not path.is_file():
         return {}
-    try:
-        info = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DatasetError(f"{path} is not valid JSON ({exc}).") from None
-    if not isinstance(info, dict):
-        raise DatasetError(f'{path} must hold a JSON object like {{"output_space": "weights", "fps": 25}}.')
-    return validate_info(info, str(path))
+    return validate_info(read_json_object(path, '{"output_space": "weights", "fps": 25}'), str(path))
 
 
 def validate_info(info: Mapping, where: str) -> dict:
