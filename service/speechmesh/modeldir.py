@@ -11,7 +11,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import torch
 from safetensors.torch import load_file, save_file
 
 from .errors import ModelDirError
@@ -89,6 +88,3 @@ def load_model_dir(path: str | Path) -> tuple[JointAudioTextModel, ModelCard]:
     model.eval()
     return model, card
 
-
-def state_to_cpu(model: torch.nn.Module) -> dict[str, torch.Tensor]:
-    return {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}

@@ -13,7 +13,7 @@ import random
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +26,7 @@ from .errors import DatasetError
 from .features import ClipFeatures, cache_key, extract_features, load_features, save_features
 from .inference import BatchInputs, collate
 from .model import JointAudioTextModel, ModelConfig, count_parameters
-from .modeldir import ModelCard, save_model_dir
+from .modeldir import ModelCard, read_card, save_model_dir, write_card
 from .styles import style_vector
 from .text_features import text_model_info
 
@@ -113,9 +113,7 @@ def prepare(
 
 
 def trim(f: ClipFeatures, n: int) -> ClipFeatures:
-    if f.n_frames == n:
-        return f
-    return ClipFeatures(f.mel[:n], f.text[:n], f.words, f.phones, f.text_present, f.transcript, f.word_source)
+    return f if f.n_frames == n else replace(f, mel=f.mel[:n], text=f.text[:n])
 
 
 def to_tensors(batch: BatchInputs) -> tuple[torch.Tensor, ...]:
@@ -302,8 +300,6 @@ def train(
             log(f"validation loss has not improved for {settings.patience} epochs; stopping")
             break
     card.training = training_summary(dataset_spec, settings, train_items, val_items, state)
-    from .modeldir import read_card, write_card
-
     best = read_card(out)
     best.training = card.training
     write_card(out, best)
