@@ -7,15 +7,18 @@ import io
 import json
 import struct
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 from starlette.testclient import TestClient
 
-from speechmesh.exporters import FORMATS, MEDIA_TYPES
+from speechmesh.animation import Animation
+from speechmesh.exporters import FORMATS, MEDIA_TYPES, encode
 from speechmesh.exporters.arrays import decode_f32, decode_npy, decode_npz
 from speechmesh.exporters.glb import read_glb
+from speechmesh.face.template import Template
 from speechmesh.server.app import create_app
 from test_server_support import STYLES, server_settings, speech_clips
 
@@ -288,10 +291,10 @@ def test_openapi_documents_both_bodies_with_examples(client):
     body = spec["paths"]["/v1/animate"]["post"]["requestBody"]["content"]
     multipart = body["multipart/form-data"]["schema"]["properties"]
     assert multipart["audio"]["format"] == "binary"
-    assert set(multipart) == {"audio", "text", "words", "style", "content", "format", "backend", "transcribe",
+    assert set(multipart) == {"audio", "avatar", "text", "words", "style", "content", "format", "backend", "transcribe",
                               "blinks", "seed"}  # fmt: skip
     for name, prop in multipart.items():
-        assert name == "audio" or "example" in prop or "examples" in prop, name
+        assert name in ("audio", "avatar") or "example" in prop or "examples" in prop, name
     assert body["application/json"]["schema"]["properties"]["audio"]["contentEncoding"] == "base64"
     assert client.get("/docs").status_code == 200
 
@@ -347,3 +350,43 @@ else:
 
     def test_openapi_conformance():
         pytest.skip("schemathesis is not installed")
+
+
+# --- the caller's own avatar ------------------------------------------------------------------------------------
+
+ICT = Path(__file__).resolve().parents[1].parent / "shared" / "assets" / "ict-facekit" / "face_f16.npz"
+
+
+def test_an_uploaded_avatar_comes_back_animated_with_its_unmatched_names():
+    """A third-party ARKit rig (ICT FaceKit, written as a glb here: 5 MB) is animated by the same result."""
+    if not ICT.exists():
+        pytest.skip(f"ICT FaceKit rig not found at {ICT}")
+    d = np.load(ICT)
+    names = [str(n) for n in d["names"]]
+    tpl = Template(name="ict", vertices=d["neutral"].astype(np.float32), faces=d["triangles"].astype(np.int32),
+                   basis=d["deltas"].astype(np.float32), basis_names=names, meters_per_unit=0.01, up_axis="Y")  # fmt: skip
+    rest = Animation(fps=25.0, duration=0.04, template=tpl, weights=np.zeros((1, len(names)), np.float32),
+                     weight_names=names)  # fmt: skip
+    avatar = encode(rest, "glb", "weights").data
+    path, text, duration = GOFORWARD
+    files = {"audio": (path.name, path.read_bytes(), "audio/wav"), "avatar": ("ict.glb", avatar, "model/gltf-binary")}
+    with TestClient(create_app(server_settings(max_upload_bytes=16_000_000))) as client:
+        r = client.post("/v1/animate", files=files, data={"text": text, "format": "glb", "backend": "procedural"})
+        bad = client.post("/v1/animate", files={"audio": files["audio"], "avatar": ("x.glb", b"not a glb", "model/gltf-binary")},
+                          data={"text": text, "format": "glb"})  # fmt: skip
+        wrong = client.post("/v1/animate", files=files, data={"text": text, "format": "usdz"})
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "model/gltf-binary"
+    assert json.loads(r.headers["x-avatar-missing"]) == ["tongueOut"]  # ICT has 53 shapes, but no tongue
+    doc, binary = read_glb(r.content)
+    assert [m["name"] for m in doc["animations"]][-1] == "speechmesh"
+    assert doc["meshes"][0]["extras"]["targetNames"] == names  # the avatar's own targets, untouched
+    # the clip drives the avatar's jaw (the rule rig opens it on every vowel)
+    sampler = doc["animations"][-1]["samplers"][0]
+    acc = doc["accessors"][sampler["output"]]
+    view = doc["bufferViews"][acc["bufferView"]]
+    values = np.frombuffer(binary, "<f4", acc["count"], view.get("byteOffset", 0) + acc.get("byteOffset", 0))
+    jaw = values.reshape(-1, len(names))[:, names.index("jawOpen")]
+    assert jaw.max() > 0.1 and len(jaw) >= frames(duration)
+    assert problem(bad, 400, "bad-template")["detail"].startswith("the avatar file")
+    assert "send format glb" in problem(wrong, 422, "invalid-field")["detail"]

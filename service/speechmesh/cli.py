@@ -136,9 +136,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     flags = {k: v for k, v in vars(args).items() if k not in ("func", "command") and v is not None}
     settings = ServerSettings(**flags)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    print(f"speechmesh: serving http://{settings.host}:{settings.port} (gRPC port {settings.grpc_port} is reserved "
-          "for the gRPC front end)", file=sys.stderr)  # fmt: skip
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info",
+    print(f"speechmesh: serving http://{settings.host}:{settings.port} and gRPC on port {settings.grpc_port}",
+          file=sys.stderr)  # fmt: skip
+    uvicorn.run(create_app(settings, grpc=settings.grpc_port > 0), host=settings.host, port=settings.port, log_level="info",
                 timeout_graceful_shutdown=int(settings.graceful_shutdown_seconds) or None)  # fmt: skip
     return 0
 
@@ -227,7 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("serve", help="run the REST service (uvicorn); flags override SPEECHMESH_* variables")
     p.add_argument("--host", help="default 127.0.0.1")
     p.add_argument("--port", type=int, help="default 8000")
-    p.add_argument("--grpc-port", type=int, help="default 50051 (served once the gRPC front end lands)")
+    p.add_argument("--grpc-port", type=int, help="default 50051; 0 turns gRPC off")
     p.add_argument("--model-dir", help="model directory (default: the bundled model)")
     p.add_argument("--backend", choices=["model", "procedural"], help="backend of requests that name none")
     p.add_argument("--engine", choices=["onnx", "torch"])

@@ -20,6 +20,8 @@ import time
 import uuid
 import zipfile
 from contextlib import asynccontextmanager
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -28,7 +30,8 @@ from fastapi import Path as FastAPIPath
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import HTMLResponse, JSONResponse, Response
+from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from starlette.datastructures import MutableHeaders, UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -67,8 +70,8 @@ MAX_HEADER_JSON = 6000  # bytes of words JSON that still go in a header; longer 
 REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
 RESULT_HEADERS = ["X-Request-ID", "X-Frame-Count", "X-FPS", "X-Duration", "X-Shape", "X-Content", "X-Model",
                   "X-Backend", "X-Blendshape-Names", "X-Word-Source", "X-Text-Used", "X-Words", "X-Words-Omitted",
-                  "X-Notes", "Server-Timing", "Retry-After", "Content-Disposition"]  # fmt: skip
-FORM_FIELDS = ("audio", "text", "words", "style", "content", "format", "backend", "transcribe", "blinks", "seed")
+                  "X-Notes", "X-Avatar-Unmatched", "X-Avatar-Missing", "Server-Timing", "Retry-After", "Content-Disposition"]  # fmt: skip
+FORM_FIELDS = ("audio", "avatar", "text", "words", "style", "content", "format", "backend", "transcribe", "blinks", "seed")
 
 
 # --- the request --------------------------------------------------------------------------------------------------
@@ -120,11 +123,22 @@ class AnimateOptions(BaseModel):
     seed: int = Field(0, ge=0, le=2**32 - 1, description="seed of the blinks", examples=[0])
 
 
+@dataclass(frozen=True)
+class AnimateUpload:
+    """What POST /v1/animate carries: the audio file, optionally the caller's avatar (glb), and the options."""
+
+    audio: bytes
+    options: AnimateOptions
+    avatar: bytes | None = None
+
+
 class AnimateJSON(AnimateOptions):
     """The JSON body of POST /v1/animate, for clients that cannot send multipart."""
 
     audio: str = Field(..., description="the audio file's bytes in base64 (a data: URL prefix is allowed)",
                        json_schema_extra={"contentEncoding": "base64"}, examples=["UklGRiQAAABXQVZFZm10IBAAAAABAAEAgD4AAAB9AAACABAAZGF0YQAAAAA="])  # fmt: skip
+    avatar: str | None = Field(None, description="your own ARKit-named avatar (.glb) in base64, to be animated "
+                               "instead of the default head (format glb)", json_schema_extra={"contentEncoding": "base64"})  # fmt: skip
 
 
 def _options_schema(model: type[BaseModel], audio: dict[str, Any]) -> dict[str, Any]:
@@ -153,6 +167,10 @@ def _as_form_field(prop: dict[str, Any]) -> dict[str, Any]:
 
 MULTIPART_SCHEMA["properties"] = {k: v if k == "audio" else _as_form_field(v)
                                   for k, v in MULTIPART_SCHEMA["properties"].items()}  # fmt: skip
+MULTIPART_SCHEMA["properties"]["avatar"] = {
+    "type": "string", "format": "binary", "description": "optional: your own ARKit-named avatar (.glb); the "
+    "response is that file with a clip driving its morph targets (format glb; X-Avatar-Unmatched lists the targets "
+    "nothing drives)"}  # fmt: skip
 JSON_SCHEMA = _options_schema(AnimateJSON, AnimateJSON.model_json_schema()["properties"]["audio"])
 
 ANIMATE_BODY = {
@@ -225,13 +243,13 @@ def _limited(receive, limit: int):
     return receive_limited
 
 
-def _decode_base64(text: str) -> bytes:
+def _decode_base64(text: str, name: str) -> bytes:
     if text.startswith("data:") and "," in text:
         text = text.split(",", 1)[1]
     try:
         return base64.b64decode(text, validate=True)
     except (binascii.Error, ValueError):
-        raise InvalidFieldError("`audio` is not valid base64; send the audio file's bytes in standard base64 "
+        raise InvalidFieldError(f"`{name}` is not valid base64; send the file's bytes in standard base64 "
                                 "(RFC 4648, with padding).") from None  # fmt: skip
 
 
@@ -243,8 +261,8 @@ def _validation_error(exc: ValidationError) -> InvalidFieldError:
     return err
 
 
-async def read_animate(request: Request, max_upload_bytes: int) -> tuple[bytes, AnimateOptions]:
-    """The audio bytes and the options of POST /v1/animate, from multipart or JSON."""
+async def read_animate(request: Request, max_upload_bytes: int) -> AnimateUpload:
+    """The audio bytes, the avatar and the options of POST /v1/animate, from multipart or JSON."""
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     limit = max_upload_bytes if ctype != "application/json" else max_upload_bytes * 4 // 3 + 65536  # base64
     length = request.headers.get("content-length", "")
@@ -257,11 +275,16 @@ async def read_animate(request: Request, max_upload_bytes: int) -> tuple[bytes, 
         try:
             fields: dict[str, str] = {}
             audio: bytes | None = None
+            avatar: bytes | None = None
             for key, value in form.multi_items():
                 if key not in FORM_FIELDS:
                     raise InvalidFieldError(f"unknown field {key!r}; the fields are: {', '.join(FORM_FIELDS)}.")
                 if key == "audio":
                     audio = await value.read() if isinstance(value, UploadFile) else value.encode()
+                elif key == "avatar":
+                    if not isinstance(value, UploadFile):
+                        raise InvalidFieldError("field 'avatar' must be a .glb file (curl -F avatar=@head.glb).")
+                    avatar = await value.read()
                 elif isinstance(value, UploadFile):
                     raise InvalidFieldError(f"field {key!r} must be text, not a file.")
                 else:
@@ -272,7 +295,7 @@ async def read_animate(request: Request, max_upload_bytes: int) -> tuple[bytes, 
             raise MissingAudioError("no audio: send the audio file in the multipart field `audio` "
                                     "(e.g. curl -F audio=@clip.wav).")  # fmt: skip
         try:
-            return audio, AnimateOptions.model_validate(fields)
+            return AnimateUpload(audio, AnimateOptions.model_validate(fields), avatar or None)
         except ValidationError as exc:
             raise _validation_error(exc) from None
     if ctype == "application/json":
@@ -289,7 +312,9 @@ async def read_animate(request: Request, max_upload_bytes: int) -> tuple[bytes, 
             parsed = AnimateJSON.model_validate(doc)
         except ValidationError as exc:
             raise _validation_error(exc) from None
-        return _decode_base64(parsed.audio), AnimateOptions.model_validate(parsed.model_dump(exclude={"audio"}))
+        avatar = _decode_base64(parsed.avatar, "avatar") if parsed.avatar else None
+        options = AnimateOptions.model_validate(parsed.model_dump(exclude={"audio", "avatar"}))
+        return AnimateUpload(_decode_base64(parsed.audio, "audio"), options, avatar)
     raise UnsupportedMediaTypeError(
         f"POST /v1/animate takes multipart/form-data (field `audio`) or application/json (base64 `audio`), not "
         f"{ctype or 'a body without a Content-Type'}."
@@ -354,6 +379,9 @@ def result_headers(animation: Animation, encoded: Encoded, content: str, request
     }
     if animation.weights is not None:
         headers["X-Blendshape-Names"] = ",".join(animation.weight_names)
+    if encoded.metadata.get("space") == "avatar":  # the caller's own avatar: say what it could not follow
+        headers["X-Avatar-Unmatched"] = _ascii_json(encoded.metadata.get("unmatched_targets", []))[:4000]
+        headers["X-Avatar-Missing"] = _ascii_json(encoded.metadata.get("missing_channels", []))[:4000]
     words = _ascii_json(meta.get("words", []))
     if len(words) <= MAX_HEADER_JSON:
         headers["X-Words"] = words
@@ -446,11 +474,27 @@ class ServiceMiddleware:
                                          time.perf_counter() - started)  # fmt: skip
 
 
+def resolve_backend(name: str | None, default: str, has_model: bool) -> str:
+    """The backend a request asked for (or the server's default), checked; REST and gRPC both use it."""
+    backend = default if name is None else name
+    if backend not in BACKENDS:
+        err = UnknownBackendError(f"unknown backend {backend!r}; choose one of: {', '.join(BACKENDS)}.")
+        err.valid = list(BACKENDS)  # type: ignore[attr-defined]
+        raise err
+    if backend == "model" and not has_model:
+        raise ModelUnavailableError("this server has no model loaded; send backend 'procedural', or start it with "
+                                    "a model directory (--model-dir).")  # fmt: skip
+    return backend
+
+
 # --- the app ----------------------------------------------------------------------------------------------------
 
 
-def create_app(settings: ServerSettings | None = None, *, pool: WorkerPool | None = None) -> FastAPI:
-    """An app with its own worker pool (started by the app's lifespan) and its own metrics registry."""
+def create_app(settings: ServerSettings | None = None, *, pool: WorkerPool | None = None, grpc: bool = False) -> FastAPI:
+    """An app with its own worker pool (started by the app's lifespan) and its own metrics registry.
+
+    ``grpc``: the lifespan also serves the gRPC front end on ``settings.grpc_port``, over the same pool.
+    """
     settings = settings or ServerSettings()
     metrics = Metrics(settings.max_batch_size)
     if pool is None:
@@ -466,10 +510,17 @@ def create_app(settings: ServerSettings | None = None, *, pool: WorkerPool | Non
         nonlocal lifespans
         lifespans += 1
         await asyncio.to_thread(pool.start)
+        grpc_server = None
+        if grpc:
+            from .grpc_server import start_grpc_server
+
+            grpc_server = await start_grpc_server(pool, settings, metrics)
         try:
             yield
         finally:
             lifespans -= 1
+            if grpc_server is not None:
+                await grpc_server.stop(settings.graceful_shutdown_seconds)
             if lifespans == 0:
                 await pool.aclose(settings.graceful_shutdown_seconds)
 
@@ -490,22 +541,17 @@ def create_app(settings: ServerSettings | None = None, *, pool: WorkerPool | Non
     _install_error_handlers(app, pool, metrics)
 
     def backend_of(name: str | None) -> str:
-        backend = settings.backend if name is None else name
-        if backend not in BACKENDS:
-            err = UnknownBackendError(f"unknown backend {backend!r}; choose one of: {', '.join(BACKENDS)}.")
-            err.valid = list(BACKENDS)  # type: ignore[attr-defined]
-            raise err
-        if backend == "model" and not pool.pipeline.has_model:
-            raise ModelUnavailableError("this server has no model loaded; send backend 'procedural', or start it with "
-                                        "a model directory (--model-dir).")  # fmt: skip
-        return backend
+        return resolve_backend(name, settings.backend, pool.pipeline.has_model)
 
     @app.post("/v1/animate", response_class=Response, responses=ANIMATE_RESPONSES, tags=["animation"],
               openapi_extra={"requestBody": ANIMATE_BODY}, summary="Animate a face from speech")  # fmt: skip
     async def animate(request: Request) -> Response:
         """Audio and a transcript (or word timestamps) in; the animation in the requested format out."""
-        audio, opts = await read_animate(request, settings.max_upload_bytes)
+        upload = await read_animate(request, settings.max_upload_bytes)
+        audio, opts = upload.audio, upload.options
         fmt = _check_format(opts.format)
+        if upload.avatar is not None and fmt != "glb":
+            raise InvalidFieldError(f"an avatar is animated into its own glb file; send format glb, not {fmt}.")
         check_content(opts.content)
         backend = backend_of(opts.backend)
         job = AnimateRequest(audio=audio, text=opts.text or None, words=opts.words, style=opts.style,
@@ -519,7 +565,7 @@ def create_app(settings: ServerSettings | None = None, *, pool: WorkerPool | Non
             exc.valid = pool.pipeline.styles(backend)  # type: ignore[attr-defined]
             raise
         t0 = time.perf_counter()
-        encoded = await pool.encode(animation, fmt, opts.content)
+        encoded = await pool.encode(animation, fmt, opts.content, avatar_glb=upload.avatar)
         animation.metadata["timings"]["encode"] = time.perf_counter() - t0
         request_id = request.scope["state"]["request_id"]
         return Response(annotate(encoded, animation, request_id), media_type=encoded.media_type,
@@ -596,7 +642,23 @@ def create_app(settings: ServerSettings | None = None, *, pool: WorkerPool | Non
         status, title, description = KINDS[kind]
         return JSONResponse({"kind": kind, "status": status, "title": title, "description": description})
 
+    _mount_web_demo(app)
     return app
+
+
+WEB_DIR = Path(__file__).parent / "web"  # the built web demo (clients/web, `make web`); not in git
+
+
+def _mount_web_demo(app: FastAPI) -> None:
+    """The web demo at ``/`` when it is built; otherwise ``/`` says how to build it."""
+    if (WEB_DIR / "index.html").exists():
+        app.mount("/", StaticFiles(directory=WEB_DIR, html=True), name="web")
+        return
+
+    @app.get("/", include_in_schema=False)
+    async def web_missing() -> HTMLResponse:
+        return HTMLResponse("<!doctype html><title>speechmesh</title><p>The web demo is not built: run <code>make "
+                            "web</code> (or <code>make run</code>). The API is at <a href=/docs>/docs</a>.</p>")  # fmt: skip
 
 
 def _install_error_handlers(app: FastAPI, pool: WorkerPool, metrics: Metrics) -> None:

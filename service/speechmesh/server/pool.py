@@ -39,6 +39,7 @@ from collections.abc import Sequence
 from concurrent.futures import Executor, Future, InvalidStateError, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, fields, replace
+from functools import partial
 from typing import Any, Literal
 
 import numpy as np
@@ -434,15 +435,22 @@ class WorkerPool:
         if job.drop_reason == reason:
             self.observer.dropped(reason)
 
-    async def encode(self, animation: Animation, format: str, content: str = "all") -> Encoded:
-        """Encode on a preprocessing worker, or for weights alone on a thread (never in the event loop's thread)."""
-        return await asyncio.wrap_future(self.encode_future(animation, format, content))
+    async def encode(self, animation: Animation, format: str, content: str = "all", *,
+                     avatar_glb: bytes | None = None) -> Encoded:  # fmt: skip
+        """Encode on a preprocessing worker, or for weights alone on a thread (never in the event loop's thread).
 
-    def encode_future(self, animation: Animation, format: str, content: str = "all") -> Future:
+        ``avatar_glb``: retarget into the caller's own avatar (glb), on a worker.
+        """
+        return await asyncio.wrap_future(self.encode_future(animation, format, content, avatar_glb=avatar_glb))
+
+    def encode_future(self, animation: Animation, format: str, content: str = "all", *,
+                      avatar_glb: bytes | None = None) -> Future:  # fmt: skip
         assert self._executor is not None, "start the pool first"
         t0 = time.perf_counter()
         try:
-            if _light(format, content):  # a few kB of weights: not worth waiting behind a preprocessing job
+            if avatar_glb is not None:
+                fut = self._executor.submit(partial(encode, avatar_glb=avatar_glb), animation, format, content)
+            elif _light(format, content):  # a few kB of weights: not worth waiting behind a preprocessing job
                 fut = self._light_encoder.submit(encode, animation, format, content)
             elif isinstance(self._executor, ProcessPoolExecutor) and animation.template is self.pipeline.template:
                 payload = {f.name: getattr(animation, f.name) for f in fields(Animation) if f.name != "template"}

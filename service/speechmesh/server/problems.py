@@ -88,6 +88,11 @@ KINDS: dict[str, tuple[int, str, str]] = {
         "Unsupported content",
         "The content cannot be written in that format, or this model does not produce it.",
     ),
+    "bad-template": (
+        400,
+        "Unusable avatar",
+        "The uploaded avatar is not a binary glTF 2.0 file with morph targets (ARKit-named blendshapes).",
+    ),
     "unknown-backend": (400, "Unknown backend", "The backend is neither 'model' nor 'procedural'."),
     "unsupported-media-type": (
         415,

@@ -27,7 +27,9 @@ class ServerSettings(BaseSettings):
 
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
-    grpc_port: int = Field(50051, ge=0, le=65535, description="served once the gRPC front end lands")
+    grpc_port: int = Field(50051, ge=0, le=65535, description="the gRPC front end's port; 0: no gRPC")
+    grpc_max_streams_per_connection: int = Field(32, ge=1, description="concurrent gRPC streams one connection may open")
+    stream_lookahead_seconds: float = Field(0.3, ge=0, le=5, description="default lookahead of StreamAnimate")
 
     # --- the pipeline ---
     model_dir: Path | None = Field(None, description="model directory; default: the bundled model")
