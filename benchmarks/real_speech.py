@@ -7,8 +7,11 @@ For every clip of ../shared/speech and the first N clips of ../shared/corpus's h
 corpus's "val_real" split: speakers of the ground-truth LibriSpeech test-other clips), with its transcript:
 
 - ``procedural``: the teacher rig (the procedural backend);
-- ``NAME``: each model given, with the transcript;
-- ``NAME/audio-only``: the same model with no transcript and recognition off (text branch blanked);
+- ``NAME``: each model given, with the transcript, as served (lips shut over the aligned bilabials:
+  teacher/constraints.py);
+- ``NAME/raw``: the same network's own output, without that constraint;
+- ``NAME/transcribed``: as served, but with no transcript (Whisper tiny.en recognises the words);
+- ``NAME/audio-only``: the network with no transcript and recognition off (text branch blanked);
 
 and the four metrics of ``speechmesh.lipsync_metrics`` on the default head: bilabial closure, pause closure,
 opening correlation (lip gap vs. RMS loudness over 40 ms) and upper-face activity. The words and phones that the
@@ -55,16 +58,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--model", action="append", default=[], help="NAME=MODEL_DIR (repeatable)")
     p.add_argument("--corpus", type=int, default=100, help="held-out corpus clips to add to ../shared/speech")
     p.add_argument("--json", type=Path, help="write the full report here")
+    p.add_argument("--transcribed", action="store_true", help="also run each model without the transcript, "
+                   "recognising the words (slower)")  # fmt: skip
     args = p.parse_args(argv)
 
-    systems: dict[str, tuple[Pipeline, str, bool]] = {}
+    # system -> (pipeline, backend, text: "transcript" | "transcribe" | "none")
+    systems: dict[str, tuple[Pipeline, str, str]] = {}
     procedural = Pipeline(PipelineSettings(model_dir=Path("/nonexistent"), engine="torch"))
-    systems["procedural"] = (procedural, "procedural", True)
+    systems["procedural"] = (procedural, "procedural", "transcript")
     for spec in args.model:
         name, _, path = spec.partition("=")
-        pipe = Pipeline(PipelineSettings(model_dir=Path(path), engine="onnx"))
-        systems[name] = (pipe, "model", True)
-        systems[f"{name}/audio-only"] = (pipe, "model", False)
+        served = Pipeline(PipelineSettings(model_dir=Path(path), engine="onnx"))
+        raw = Pipeline(PipelineSettings(model_dir=Path(path), engine="onnx", close_bilabials=False))
+        systems[name] = (served, "model", "transcript")
+        systems[f"{name}/raw"] = (raw, "model", "transcript")
+        if args.transcribed:
+            systems[f"{name}/transcribed"] = (served, "model", "transcribe")
+        systems[f"{name}/audio-only"] = (raw, "model", "none")
     template = procedural.template
 
     per: dict[str, list[dict[str, float]]] = {s: [] for s in systems}
@@ -75,9 +85,9 @@ def main(argv: list[str] | None = None) -> int:
         audio = decode_audio(path)
         fps = None
         reference = None
-        for system, (pipe, backend, with_text) in systems.items():
-            request = AnimateRequest(audio=audio, text=transcript if with_text else None, backend=backend,
-                                     transcribe=False)  # fmt: skip
+        for system, (pipe, backend, text) in systems.items():
+            request = AnimateRequest(audio=audio, text=transcript if text == "transcript" else None, backend=backend,
+                                     transcribe=text == "transcribe")  # fmt: skip
             t0 = time.perf_counter()
             animation = pipe.run(request)
             seconds[system] += time.perf_counter() - t0

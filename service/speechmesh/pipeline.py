@@ -71,6 +71,8 @@ class PipelineSettings:
     fps: float = 25.0  # frame rate of the procedural backend when no model is loaded
     max_audio_seconds: float = DEFAULT_MAX_SECONDS
     default_backend: Backend = "model"
+    # Shut the network's lips over the aligned P/B/M phones (teacher/constraints.py); False: the raw network.
+    close_bilabials: bool = True
 
 
 class Pipeline:
@@ -185,8 +187,13 @@ class Pipeline:
 
             model_id, fps, space, names = "procedural", self.fps, "weights", list(ARKIT_BLENDSHAPES)
         weights = offsets = None
+        closed = 0
         if space == "weights":
             weights = np.clip(output, 0.0, 1.0).astype(np.float32)
+            if request.backend == "model" and self.settings.close_bilabials and features.phones:
+                from .teacher.constraints import close_lips_at_bilabials
+
+                weights, closed = close_lips_at_bilabials(weights, names, features.phones, prepared.audio.duration, fps)
             if request.blinks:
                 from .teacher.blinks import add_blinks
 
@@ -202,6 +209,7 @@ class Pipeline:
             "notes": features.notes,
             "words": words_to_json(features.words),
             "timings": prepared.timings,
+            "bilabials_closed": closed,
         }
         return Animation(
             fps=fps,
