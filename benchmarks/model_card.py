@@ -28,16 +28,20 @@ def fmt(v: object, digits: int = 4) -> str:
 
 
 def missed_targets(real: dict | None, system: str = "default") -> list[str]:
-    """Limitation lines for every real-speech target the model misses."""
+    """Limitation lines for every real-speech target the served model, or the raw network, misses."""
     if not real or system not in real["summary"]:
         return []
-    m = real["summary"][system]
-    return [
-        f"- Misses the real-speech target for {key.replace('_', ' ')}: {m[key]:.2f} against ≥ {goal} "
-        "(short lip closures are smoothed; the procedural backend closes them exactly)."
-        for key, goal in TARGETS.items()
-        if m[key] < goal
-    ]
+    lines = []
+    for name, what in ((system, "The served model misses"), (f"{system}/raw", "The raw network (no constraint) misses")):
+        m = real["summary"].get(name)
+        if m:
+            lines += [f"- {what} the real-speech target for {key.replace('_', ' ')}: {m[key]:.2f} against ≥ {goal}."
+                      for key, goal in TARGETS.items() if m[key] < goal]  # fmt: skip
+    if f"{system}/raw" in real["summary"]:
+        lines.append("- Lips meet at P, B and M because the service shuts them over the *aligned* bilabials "
+                     "(`teacher/constraints.py`); the network alone smooths most of these 2–3-frame closures away. "
+                     "Without a transcript, with recognition off, there are no phones and no constraint.")  # fmt: skip
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -115,6 +119,12 @@ def main(argv: list[str] | None = None) -> int:
             f"## Real speech ({real['clips']} clips, {real['audio_seconds']} s: ../shared/speech and held-out corpus speakers)",
             "",
             "Targets: bilabial closure ≥ 0.8, pause closure ≥ 0.8, opening correlation ≥ 0.5, upper-face activity > 0.",
+            "",
+            "`default` is what the service returns: the network's weights with the lips shut over the bilabials of",
+            "the forced alignment (jaw, rounding and upper face untouched). `default/raw` is the network alone. The",
+            "metric measures against the same alignment, so the served bilabial score is high by construction",
+            "wherever alignment succeeds; `default/raw` is the honest measure of what the network learned.",
+            "`/transcribed`: no transcript, words recognised by Whisper tiny.en; `/audio-only`: no words at all.",
             "",
             "| system | bilabial closure | pause closure | opening correlation | upper-face activity | real-time factor |",
             "| --- | ---: | ---: | ---: | ---: | ---: |",

@@ -39,6 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     text = args.text or transcript_of(args.clip)
     audio = decode_audio(args.clip)
     model = Pipeline(PipelineSettings(model_dir=args.model)).run(AnimateRequest(audio=audio, text=text))
+    raw = Pipeline(PipelineSettings(model_dir=args.model, close_bilabials=False)).run(
+        AnimateRequest(audio=audio, text=text)
+    )
     teacher = Pipeline(PipelineSettings(model_dir=args.model)).run(
         AnimateRequest(audio=audio, text=text, backend="procedural")
     )
@@ -46,7 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     fig, axes = plt.subplots(len(SHAPES) + 1, 1, figsize=(12, 7), sharex=True,
                              gridspec_kw={"height_ratios": [3] * len(SHAPES) + [1]})  # fmt: skip
     for ax, shape in zip(axes, SHAPES, strict=False):
-        for anim, label, style in ((teacher, "teacher rig", "--"), (model, "model", "-")):
+        for anim, label, style in ((teacher, "teacher rig", "--"), (raw, "network alone", ":"),
+                                   (model, "model as served (lips shut at aligned P/B/M)", "-")):  # fmt: skip
             ax.plot(anim.times, anim.weights[:, anim.weight_names.index(shape)], style, label=label)
         ax.set_ylabel(shape)
         ax.set_ylim(-0.02, 1.0)
