@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from speechmesh.errors import UnknownStyleError
+from speechmesh.errors import ModelDirError, UnknownStyleError
 from speechmesh.model import JointAudioTextModel, ModelConfig, count_parameters, tensor_fusion
 from speechmesh.modeldir import ModelCard, load_model_dir, save_model_dir
 from speechmesh.onnx_export import OnnxRunner, export_onnx, parity_check
@@ -147,3 +147,14 @@ def test_model_directory_round_trip_and_onnx_parity(tmp_path):
         ref = loaded(mel, text, style, lens, present).numpy()
     got = OnnxRunner(onnx_path)(mel.numpy(), text.numpy(), style.numpy(), lens.numpy(), present.numpy())
     assert np.abs(ref - got).max() <= 1e-4
+
+
+def test_onnx_providers_are_configurable_and_a_missing_one_says_what_to_install(tmp_path):
+    cfg = ModelConfig(text_dim=24, n_styles=2, output_dim=10)
+    card = ModelCard(id="unit", config=cfg, styles=["a", "b"], basis_names=[f"s{i}" for i in range(10)])
+    save_model_dir(tmp_path, JointAudioTextModel(cfg), card)
+    onnx_path = export_onnx(tmp_path)
+    runner = OnnxRunner(onnx_path, providers=["CPUExecutionProvider"])
+    assert runner.session.get_providers() == ["CPUExecutionProvider"]
+    with pytest.raises(ModelDirError, match="CUDAExecutionProvider.*onnxruntime-gpu"):
+        OnnxRunner(onnx_path, providers=["CUDAExecutionProvider", "CPUExecutionProvider"])

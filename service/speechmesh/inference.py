@@ -70,12 +70,13 @@ def onnx_cache_path(model_dir: str | Path) -> Path:
 class Predictor:
     """A loaded model directory; ``engine="onnx"`` (the serving default) needs ``model.onnx`` beside it."""
 
-    def __init__(self, model_dir: str | Path, engine: Engine = "onnx", threads: int = 1) -> None:
+    def __init__(self, model_dir: str | Path, engine: Engine = "onnx", threads: int = 1,
+                 providers: Sequence[str] | None = None) -> None:  # fmt: skip
         self.model, self.card = load_model_dir(model_dir)
         self.engine = engine
         self._onnx = None
         if engine == "onnx":
-            from .onnx_export import OnnxRunner, export_onnx
+            from .onnx_export import DEFAULT_PROVIDERS, OnnxRunner, export_onnx
 
             onnx_path = Path(model_dir) / ONNX_FILE
             if not onnx_path.is_file():
@@ -85,7 +86,7 @@ class Predictor:
                     tmp = onnx_path.with_suffix(f".{os.getpid()}.tmp")
                     export_onnx(model_dir, tmp)
                     tmp.replace(onnx_path)
-            self._onnx = OnnxRunner(onnx_path, threads=threads)
+            self._onnx = OnnxRunner(onnx_path, threads=threads, providers=providers or DEFAULT_PROVIDERS)
 
     @property
     def model_card(self) -> ModelCard:

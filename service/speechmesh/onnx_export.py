@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -55,18 +56,27 @@ def export_onnx(model_dir: str | Path, out: str | Path | None = None) -> Path:
     return path
 
 
+# Execution providers in order of preference; e.g. ("CUDAExecutionProvider", "CPUExecutionProvider") on a GPU.
+DEFAULT_PROVIDERS: tuple[str, ...] = ("CPUExecutionProvider",)
+
+
 class OnnxRunner:
     """The exported network under ONNX Runtime; same call as the torch model, numpy in and out."""
 
-    def __init__(self, path: str | Path, threads: int = 1) -> None:
+    def __init__(self, path: str | Path, threads: int = 1, providers: Sequence[str] = DEFAULT_PROVIDERS) -> None:
         import onnxruntime as ort
 
         if not Path(path).is_file():
             raise ModelDirError(f"{path} is missing; run `speechmesh export-onnx MODEL_DIR` first.")
+        available = ort.get_available_providers()
+        unknown = [p for p in providers if p not in available]
+        if unknown or not providers:
+            raise ModelDirError(f"ONNX Runtime here has no {', '.join(unknown) or 'provider named'}; it has "
+                                f"{', '.join(available)} (the CUDA provider needs the onnxruntime-gpu package).")  # fmt: skip
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
-        self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        self.session = ort.InferenceSession(str(path), opts, providers=list(providers))
         # Ablations drop an input the graph never reads (audio-only has no text), so feed only what it takes.
         self.inputs = {i.name for i in self.session.get_inputs()}
 

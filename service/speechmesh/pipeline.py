@@ -68,6 +68,7 @@ class PipelineSettings:
     model_dir: Path | None = None  # None: the bundled default model
     engine: Literal["onnx", "torch"] = "onnx"
     threads: int = 1
+    onnx_providers: tuple[str, ...] = ("CPUExecutionProvider",)  # ONNX Runtime execution providers, preferred first
     fps: float = 25.0  # frame rate of the procedural backend when no model is loaded
     max_audio_seconds: float = DEFAULT_MAX_SECONDS
     default_backend: Backend = "model"
@@ -93,7 +94,8 @@ class Pipeline:
             raise ModelDirError(
                 f"no model in {model_dir}; train one with `speechmesh train` or use backend 'procedural'."
             )
-        return Predictor(model_dir, engine=self.settings.engine, threads=self.settings.threads)
+        return Predictor(model_dir, engine=self.settings.engine, threads=self.settings.threads,
+                         providers=self.settings.onnx_providers)  # fmt: skip
 
     @property
     def has_model(self) -> bool:
