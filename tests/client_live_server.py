@@ -1,0 +1,96 @@
+"""One live ``speechmesh serve`` per test process for the client tests (Python and TypeScript share it).
+
+REST on a free port; gRPC on another once ``speechmesh.server.grpc_server`` exists (until then gRPC is off and the
+gRPC tests skip). The server runs the test model (tests/test_server_support.py) with thread workers.
+"""
+
+from __future__ import annotations
+
+import atexit
+import importlib.util
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx2 as httpx
+
+from test_server_support import shared_model_dir
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def ensure_client_importable() -> None:
+    """A fresh clone may not have run ``pip install -e clients/python`` yet: import it from the tree then."""
+    if importlib.util.find_spec("speechmesh_client") is None:
+        sys.path.insert(0, str(REPO / "clients" / "python"))
+
+
+def grpc_server_available() -> bool:
+    try:
+        return importlib.util.find_spec("speechmesh.server.grpc_server") is not None
+    except ImportError:
+        return False
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class LiveServer:
+    url: str
+    grpc_target: str | None  # host:port, or None while the gRPC front end does not exist
+    proc: subprocess.Popen
+    log_path: Path
+
+    def log_tail(self, chars: int = 4000) -> str:
+        return self.log_path.read_text(errors="replace")[-chars:]
+
+
+_SERVER: LiveServer | None = None
+
+
+def live_server() -> LiveServer:
+    """Start the server on first use (and stop it when the process exits)."""
+    global _SERVER
+    if _SERVER is not None and _SERVER.proc.poll() is None:
+        return _SERVER
+    port = free_port()
+    grpc_port = free_port() if grpc_server_available() else 0
+    log_path = Path(tempfile.mkdtemp(prefix="speechmesh-client-test-")) / "server.log"
+    log = log_path.open("w")
+    cmd = [sys.executable, "-m", "speechmesh.cli", "serve", "--port", str(port), "--grpc-port", str(grpc_port),
+           "--model-dir", str(shared_model_dir()), "--workers", "1", "--prepare-mode", "thread",
+           "--max-batch-wait", "0"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
+    atexit.register(_stop, proc)
+    url = f"http://127.0.0.1:{port}"
+    end = time.monotonic() + 180
+    while True:
+        if proc.poll() is not None or time.monotonic() > end:
+            proc.kill()
+            raise RuntimeError(f"the server did not become ready:\n{log_path.read_text()[-4000:]}")
+        try:
+            if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
+                break
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    _SERVER = LiveServer(url, f"127.0.0.1:{grpc_port}" if grpc_port else None, proc, log_path)
+    return _SERVER
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
