@@ -126,20 +126,21 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     """The REST service under uvicorn; flags override SPEECHMESH_* environment variables."""
-    import logging
+    import os
 
     import uvicorn
 
     from .server.app import create_app
+    from .server.logging import configure_logging
     from .server.settings import ServerSettings
 
     flags = {k: v for k, v in vars(args).items() if k not in ("func", "command") and v is not None}
+    os.environ.setdefault("SPEECHMESH_LOG_FORMAT", "json")  # a service logs JSON lines; SPEECHMESH_LOG_FORMAT=text
     settings = ServerSettings(**flags)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging(settings.log_format, settings.log_level)
     print(f"speechmesh: serving http://{settings.host}:{settings.port} and gRPC on port {settings.grpc_port}",
           file=sys.stderr)  # fmt: skip
-    uvicorn.run(create_app(settings, grpc=settings.grpc_port > 0), host=settings.host, port=settings.port, log_level="info",
-                timeout_graceful_shutdown=int(settings.graceful_shutdown_seconds) or None)  # fmt: skip
+    uvicorn.run(create_app(settings, grpc=settings.grpc_port > 0), **settings.uvicorn_options())
     return 0
 
 
@@ -244,6 +245,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-upload-bytes", type=int)
     p.add_argument("--cors-origins", help="comma-separated origins allowed to call from a browser")
     p.add_argument("--api-keys", help="comma-separated bearer keys (better: SPEECHMESH_API_KEYS)")
+    p.add_argument("--api-keys-file", help="file of bearer keys, one per line (# comments allowed)")
+    p.add_argument("--log-format", choices=["json", "text"], help="default json (SPEECHMESH_LOG_FORMAT)")
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("demo", help="animate a real clip with the bundled model into a glb")

@@ -11,6 +11,7 @@ import asyncio
 import base64
 import binascii
 import contextlib
+import hashlib
 import hmac
 import io
 import json
@@ -24,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import h11
 import numpy as np
 from fastapi import FastAPI, Query, Request
 from fastapi import Path as FastAPIPath
@@ -35,21 +37,27 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from starlette.datastructures import MutableHeaders, UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.formparsers import MultiPartException, MultiPartParser
 from starlette.requests import ClientDisconnect
+from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from ..animation import Animation
-from ..errors import SpeechmeshError, UnknownStyleError
+from ..errors import InvalidTextError, SpeechmeshError, UnknownStyleError
 from ..exporters import CONTENTS, FORMATS, MEDIA_TYPES, Encoded, UnknownFormatError, UnsupportedContentError
 from ..exporters import check_format as _check_format
 from ..exporters.base import check_content
 from ..pipeline import BACKENDS, AnimateRequest, UnknownBackendError
+from .logging import REQUEST_ID as REQUEST_ID_VAR
+from .logging import log_access
 from .metrics import Metrics
 from .pool import PoolClosedError, QueueFullError, WorkerPool
 from .problems import (
     KINDS,
     PROBLEM_MEDIA_TYPE,
     PROBLEM_SCHEMA,
+    BodyTimeoutError,
     InvalidFieldError,
+    InvalidMultipartError,
     MissingAudioError,
     ModelUnavailableError,
     NotReadyError,
@@ -212,8 +220,10 @@ ANIMATE_RESPONSES: dict[int | str, dict[str, Any]] = {
             "application/json": {"schema": {"type": "object", "description": "format json: speechmesh.weights/1"}},
         },  # fmt: skip
     },
-    400: _problem("bad input: no audio, too short, bad words, unknown style, format, content or backend"),
+    400: _problem("bad input: no audio, too short, bad words, unknown style, format, content or backend, a "
+                  "transcript too long or not UTF-8, a malformed multipart body"),
     401: _problem("an API key is required"),
+    408: _problem("the request body stopped arriving (or arrived too slowly)"),
     413: _problem("the upload or the audio is too large"),
     415: _problem("unreadable or unsupported audio, or a body that is neither multipart nor JSON"),
     422: _problem("a field has the wrong type"),
@@ -226,13 +236,31 @@ COMMON_RESPONSES = {401: _problem("an API key is required"), 422: _problem("a fi
 # --- reading a request ------------------------------------------------------------------------------------------
 
 
-def _limited(receive, limit: int):
-    """The ASGI receive of a request body that may not exceed ``limit`` bytes (checked while it streams)."""
+def _limited(receive, limit: int, idle_timeout: float | None = None, total_timeout: float | None = None):
+    """The ASGI receive of a request body that may not exceed ``limit`` bytes (checked while it streams).
+
+    ``idle_timeout``: seconds to wait for each next chunk; ``total_timeout``: seconds for the whole body. A client
+    that stalls or trickles gets BodyTimeoutError (408), so it holds the connection for bounded time only.
+    """
     seen = 0
+    end = None if total_timeout is None else time.monotonic() + total_timeout
 
     async def receive_limited():
         nonlocal seen
-        message = await receive()
+        wait = idle_timeout
+        if end is not None:
+            left = end - time.monotonic()
+            wait = left if wait is None else min(wait, left)
+        if wait is None:
+            message = await receive()
+        else:
+            try:
+                message = await asyncio.wait_for(receive(), max(wait, 0.0))
+            except asyncio.TimeoutError:
+                raise BodyTimeoutError(
+                    f"the request body stopped arriving after {seen} bytes (the server waits {idle_timeout:g} s for "
+                    f"each chunk and {total_timeout:g} s for all of it); send the whole body without pauses."
+                ) from None
         if message["type"] == "http.request":
             seen += len(message.get("body", b""))
             if seen > limit:
@@ -241,6 +269,31 @@ def _limited(receive, limit: int):
         return message
 
     return receive_limited
+
+
+class _StrictMultiPartParser(MultiPartParser):
+    """Starlette's parser, but a text field that is not UTF-8 is an error rather than silently read as latin-1."""
+
+    def on_part_end(self) -> None:
+        part = self._current_part
+        if part.file is None:
+            try:
+                bytes(part.data).decode("utf-8")
+            except UnicodeDecodeError as exc:
+                name = part.field_name
+                detail = (f"field {name!r} is not UTF-8 text (invalid byte at position {exc.start}); send text fields "
+                          "encoded as UTF-8.")  # fmt: skip
+                raise (InvalidTextError(detail) if name == "text" else InvalidFieldError(detail)) from None
+        super().on_part_end()
+
+
+async def _read_multipart(request: Request) -> Any:
+    try:
+        async with contextlib.aclosing(request.stream()) as stream:
+            return await _StrictMultiPartParser(request.headers, stream, max_files=4, max_fields=32).parse()
+    except MultiPartException as exc:
+        raise InvalidMultipartError(f"the multipart body is malformed ({exc.message}); send multipart/form-data "
+                                    "with the boundary of its Content-Type and complete parts.") from None  # fmt: skip
 
 
 def _decode_base64(text: str, name: str) -> bytes:
@@ -261,17 +314,21 @@ def _validation_error(exc: ValidationError) -> InvalidFieldError:
     return err
 
 
-async def read_animate(request: Request, max_upload_bytes: int) -> AnimateUpload:
-    """The audio bytes, the avatar and the options of POST /v1/animate, from multipart or JSON."""
+async def read_animate(request: Request, max_upload_bytes: int, *, body_timeout: float | None = None,
+                       body_total_timeout: float | None = None) -> AnimateUpload:  # fmt: skip
+    """The audio bytes, the avatar and the options of POST /v1/animate, from multipart or JSON.
+
+    ``body_timeout``: seconds to wait for each chunk of the body; ``body_total_timeout``: for all of it (408).
+    """
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     limit = max_upload_bytes if ctype != "application/json" else max_upload_bytes * 4 // 3 + 65536  # base64
     length = request.headers.get("content-length", "")
     if length.isdigit() and int(length) > limit:
         raise UploadTooLargeError(f"the request body is {int(length)} bytes, over the limit of {limit}; send a shorter "
                                   "or more compressed file (FLAC, OGG, MP3).")  # fmt: skip
-    body_request = Request(request.scope, receive=_limited(request.receive, limit))
+    body_request = Request(request.scope, receive=_limited(request.receive, limit, body_timeout, body_total_timeout))
     if ctype == "multipart/form-data":
-        form = await body_request.form(max_files=4, max_fields=32)
+        form = await _read_multipart(body_request)
         try:
             fields: dict[str, str] = {}
             audio: bytes | None = None
@@ -418,6 +475,16 @@ def annotate(encoded: Encoded, animation: Animation, request_id: str) -> bytes:
 # --- middleware: request ids, API keys, metrics, last-resort errors ---------------------------------------------
 
 
+def key_matches(token: bytes, keys: list[bytes]) -> bool:
+    """Whether ``token`` is one of ``keys``, in time that depends on neither which key matched nor their lengths:
+    every key is compared (no early exit), as SHA-256 digests of equal length."""
+    digest = hashlib.sha256(token).digest()
+    ok = 0
+    for key in keys:
+        ok |= hmac.compare_digest(digest, hashlib.sha256(key).digest())
+    return bool(ok) and bool(token)
+
+
 class ServiceMiddleware:
     def __init__(self, app, *, api_keys: list[bytes], metrics: Metrics) -> None:
         self.app = app
@@ -429,10 +496,7 @@ class ServiceMiddleware:
             return True
         header = dict(scope.get("headers", [])).get(b"authorization", b"")
         scheme, _, token = header.partition(b" ")
-        ok = False
-        for key in self.api_keys:  # compare against every key, so the time taken says nothing about which matched
-            ok |= hmac.compare_digest(token.strip(), key)
-        return ok and scheme.lower() == b"bearer"
+        return key_matches(token.strip(), self.api_keys) and scheme.lower() == b"bearer"
 
     async def __call__(self, scope, receive, send) -> None:
         if scope["type"] != "http":
@@ -441,6 +505,7 @@ class ServiceMiddleware:
         incoming = dict(scope.get("headers", [])).get(b"x-request-id", b"").decode("latin-1")
         request_id = incoming if REQUEST_ID.match(incoming) else uuid.uuid4().hex[:20]
         scope.setdefault("state", {})["request_id"] = request_id
+        token = REQUEST_ID_VAR.set(request_id)  # every log line of this request names it
         started = time.perf_counter()
         status = 500
         response_started = False
@@ -469,9 +534,73 @@ class ServiceMiddleware:
                                             f"id {request_id}.", instance=scope["path"], request_id=request_id)  # fmt: skip
                 await response(scope, receive, send_with_id)
         finally:
-            route = scope.get("route")
-            self.metrics.observe_request(getattr(route, "path", "other"), scope.get("method", ""), status,
-                                         time.perf_counter() - started)  # fmt: skip
+            route = getattr(scope.get("route"), "path", "other")
+            seconds = time.perf_counter() - started
+            self.metrics.observe_request(route, scope.get("method", ""), status, seconds)
+            log_access(route, scope.get("method", ""), status, seconds, request_id)
+            REQUEST_ID_VAR.reset(token)
+
+
+def check_text_length(text: str | None, max_chars: int) -> None:
+    """Refuse an over-long transcript before it takes a place in the queue (REST and gRPC both use it)."""
+    if text is not None and len(text) > max_chars:
+        raise InvalidTextError(f"the transcript is {len(text)} characters long, over this server's limit of "
+                               f"{max_chars}; shorten it, or split the audio and transcript into parts.")  # fmt: skip
+
+
+class HeadTimeoutProtocol(H11Protocol):
+    """uvicorn's HTTP/1.1 protocol with a deadline for each request's head (request line and headers).
+
+    uvicorn waits forever for a head that never completes, so a client that opens connections and sends a few
+    bytes of headers (slowloris) would hold them all; this answers 408 and closes after ``head_timeout`` s.
+    Use it with ``uvicorn.run(..., http=head_timeout_protocol(seconds))`` (ServerSettings.uvicorn_options does).
+    """
+
+    head_timeout = 10.0
+    _head_timer: asyncio.TimerHandle | None = None
+
+    def connection_made(self, transport) -> None:  # type: ignore[override]
+        super().connection_made(transport)
+        self._arm_head_timer()
+
+    def on_response_complete(self) -> None:
+        super().on_response_complete()
+        if not self.transport.is_closing():
+            self._arm_head_timer()  # the next request's head, on a kept-alive connection
+
+    def handle_events(self) -> None:
+        super().handle_events()
+        if self.conn.their_state is not h11.IDLE:  # a whole head has arrived
+            self._cancel_head_timer()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._cancel_head_timer()
+        super().connection_lost(exc)
+
+    def _arm_head_timer(self) -> None:
+        self._cancel_head_timer()
+        self._head_timer = self.loop.call_later(self.head_timeout, self._head_timed_out)
+
+    def _cancel_head_timer(self) -> None:
+        if self._head_timer is not None:
+            self._head_timer.cancel()
+            self._head_timer = None
+
+    def _head_timed_out(self) -> None:
+        self._head_timer = None
+        if self.conn.their_state is not h11.IDLE or self.transport.is_closing():
+            return
+        body = json.dumps(problem_body(408, "request-timeout", f"the request's headers did not arrive within "
+                                       f"{self.head_timeout:g} s; send the whole request without pauses.")).encode()  # fmt: skip
+        head = (f"HTTP/1.1 408 Request Timeout\r\ncontent-type: {PROBLEM_MEDIA_TYPE}\r\ncontent-length: {len(body)}"
+                "\r\nconnection: close\r\n\r\n").encode()  # fmt: skip
+        self.transport.write(head + body)
+        self.transport.close()
+
+
+def head_timeout_protocol(seconds: float) -> type[HeadTimeoutProtocol]:
+    """HeadTimeoutProtocol with its deadline set, as the ``http`` class of uvicorn."""
+    return type("HeadTimeoutProtocol", (HeadTimeoutProtocol,), {"head_timeout": float(seconds)})
 
 
 def resolve_backend(name: str | None, default: str, has_model: bool) -> str:
@@ -532,7 +661,7 @@ def create_app(settings: ServerSettings | None = None, *, pool: WorkerPool | Non
         lifespan=lifespan,
     )
     app.state.settings, app.state.pool, app.state.metrics = settings, pool, metrics
-    keys = [k.get_secret_value().encode() for k in settings.api_keys]
+    keys = settings.all_api_keys()
     app.add_middleware(ServiceMiddleware, api_keys=keys, metrics=metrics)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
@@ -547,8 +676,10 @@ def create_app(settings: ServerSettings | None = None, *, pool: WorkerPool | Non
               openapi_extra={"requestBody": ANIMATE_BODY}, summary="Animate a face from speech")  # fmt: skip
     async def animate(request: Request) -> Response:
         """Audio and a transcript (or word timestamps) in; the animation in the requested format out."""
-        upload = await read_animate(request, settings.max_upload_bytes)
+        upload = await read_animate(request, settings.max_upload_bytes, body_timeout=settings.body_timeout_seconds,
+                                    body_total_timeout=settings.request_timeout)  # fmt: skip
         audio, opts = upload.audio, upload.options
+        check_text_length(opts.text, settings.max_text_chars)
         fmt = _check_format(opts.format)
         if upload.avatar is not None and fmt != "glb":
             raise InvalidFieldError(f"an avatar is animated into its own glb file; send format glb, not {fmt}.")

@@ -119,6 +119,7 @@ class PoolStats:
     completed: int = 0
     failed: int = 0
     rejected: int = 0  # refused at admission (queue full or closed)
+    crashes: int = 0  # times a preprocessing process died and the processes were replaced
     prepared: int = 0
     batches: int = 0
     batched_items: int = 0
@@ -267,6 +268,7 @@ class WorkerPool:
         self._stopping = False
         self._threads: list[threading.Thread] = []
         self._executor: Executor | None = None
+        self._executor_lock = threading.Lock()
         self._light_encoder = ThreadPoolExecutor(1, thread_name_prefix="speechmesh-encode")
         self._model_pipelines: list[Pipeline] = []
 
@@ -441,7 +443,12 @@ class WorkerPool:
 
         ``avatar_glb``: retarget into the caller's own avatar (glb), on a worker.
         """
-        return await asyncio.wrap_future(self.encode_future(animation, format, content, avatar_glb=avatar_glb))
+        fut = self.encode_future(animation, format, content, avatar_glb=avatar_glb)
+        try:
+            return await asyncio.wrap_future(fut)
+        except BrokenProcessPool:
+            raise WorkerCrashedError("a worker process died while encoding this animation; send the request "
+                                     "again.") from None  # fmt: skip
 
     def encode_future(self, animation: Animation, format: str, content: str = "all", *,
                       avatar_glb: bytes | None = None) -> Future:  # fmt: skip
@@ -457,7 +464,12 @@ class WorkerPool:
                 fut = self._executor.submit(_encode_in_process, payload, format, content)
             else:
                 fut = self._executor.submit(encode, animation, format, content)
-        except (BrokenProcessPool, RuntimeError) as exc:  # shut down, or a worker died
+        except BrokenProcessPool:  # a worker died: new ones for this and the next requests
+            broken = self._executor
+            if self._replace_executor(broken) is broken or self._closed:
+                raise PoolClosedError("the encoder is not available; send the request again.") from None
+            return self.encode_future(animation, format, content, avatar_glb=avatar_glb)
+        except RuntimeError as exc:  # shut down
             raise PoolClosedError(f"the encoder is not available ({exc}); send the request again.") from None
         with self._lock:
             self._encodes.add(fut)
@@ -566,15 +578,45 @@ class WorkerPool:
             job.dispatched = time.monotonic()
             executor = self._executor
             try:
-                if isinstance(executor, ProcessPoolExecutor):
-                    fut = executor.submit(_prepare_in_process, job.request)
-                else:
-                    fut = executor.submit(prepare_one, self.pipeline, job.request)
-            except (BrokenProcessPool, RuntimeError) as exc:
+                fut = self._submit_prepare(executor, job)
+            except BrokenProcessPool:  # a worker died while idle: this job never reached it, so it gets new ones
+                executor = self._replace_executor(executor)
+                try:
+                    fut = self._submit_prepare(executor, job)
+                except (BrokenProcessPool, RuntimeError) as exc:
+                    self._fail(job, WorkerCrashedError(f"a preprocessing worker failed ({exc}); send it again."))
+                    continue
+            except RuntimeError as exc:  # shut down meanwhile
                 self._fail(job, WorkerCrashedError(f"a preprocessing worker failed ({exc}); send the request again."))
                 continue
             self._preparing += 1
             fut.add_done_callback(lambda f, job=job, ex=executor: self._events.put((job, f, ex)))
+
+    def _submit_prepare(self, executor: Executor, job: _Job) -> Future:
+        if isinstance(executor, ProcessPoolExecutor):
+            return executor.submit(_prepare_in_process, job.request)
+        return executor.submit(prepare_one, self.pipeline, job.request)
+
+    def _replace_executor(self, broken: Executor) -> Executor:
+        """New preprocessing processes in place of a pool one of whose processes died (once per broken pool).
+
+        ProcessPoolExecutor fails every future it holds when any of its processes dies, so those requests fail
+        fast with WorkerCrashedError (503) rather than wait for their deadline; the replacement serves the next.
+        """
+        with self._executor_lock:
+            if broken is not self._executor or self._closed:
+                return self._executor  # type: ignore[return-value]
+            log.error("a preprocessing process died; starting new ones")
+            self.stats.crashes += 1
+            self._executor = self._make_executor()
+        broken.shutdown(wait=False, cancel_futures=True)
+        return self._executor
+
+    def worker_pids(self) -> list[int]:
+        """Process ids of the preprocessing processes now running (none in thread mode)."""
+        executor = self._executor
+        processes = getattr(executor, "_processes", None) or {}
+        return sorted(pid for pid, proc in list(processes.items()) if proc.is_alive())
 
     def _on_prepared(self, job: _Job, fut: Future, executor: Executor) -> None:
         try:
@@ -584,9 +626,7 @@ class WorkerPool:
             return
         except BrokenProcessPool as exc:
             self._fail(job, WorkerCrashedError(f"a preprocessing worker died ({exc}); send the request again."))
-            if executor is self._executor and not self._closed:
-                log.error("a preprocessing process died; starting new ones")
-                self._executor = self._make_executor()
+            self._replace_executor(executor)
             return
         except BaseException as exc:  # a bug: the front end answers 500 with the request id
             log.exception("preprocessing failed")

@@ -42,6 +42,20 @@ class UnauthorizedError(SpeechmeshError):
     kind = "unauthorized"
 
 
+class BodyTimeoutError(SpeechmeshError):
+    """The client stopped sending its request body (or sent it too slowly): its slot is freed."""
+
+    http_status = 408
+    grpc_code = "DEADLINE_EXCEEDED"
+    kind = "request-timeout"
+
+
+class InvalidMultipartError(SpeechmeshError):
+    """The multipart/form-data body does not parse (bad boundary, truncated part, field not UTF-8)."""
+
+    kind = "invalid-multipart"
+
+
 class ModelUnavailableError(SpeechmeshError):
     http_status = 503
     grpc_code = "UNAVAILABLE"
@@ -69,6 +83,18 @@ KINDS: dict[str, tuple[int, str, str]] = {
         "The audio is longer than the server's limit (max_audio_seconds in GET /readyz); split it.",
     ),
     "upload-too-large": (413, "Upload too large", "The request body is larger than the server accepts."),
+    "request-timeout": (
+        408,
+        "Request timed out",
+        "The request's headers or body stopped arriving, or took longer than the server waits; send it again "
+        "without pauses.",
+    ),
+    "invalid-multipart": (
+        400,
+        "Malformed multipart body",
+        "The multipart/form-data body does not parse: check the boundary, that every part is complete, and that "
+        "text fields are UTF-8.",
+    ),
     "invalid-words": (
         400,
         "Bad word timestamps",
@@ -150,6 +176,9 @@ def error_headers(exc: SpeechmeshError) -> dict[str, str]:
         headers["Retry-After"] = "5"
     if isinstance(exc, UnauthorizedError):
         headers["WWW-Authenticate"] = 'Bearer realm="speechmesh"'
+    if isinstance(exc, (BodyTimeoutError, UploadTooLargeError)):
+        # the rest of the body is unread: close, or a client that keeps trickling keeps the connection forever
+        headers["Connection"] = "close"
     return headers
 
 

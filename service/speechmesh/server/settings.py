@@ -14,6 +14,7 @@ from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from ..audio import DEFAULT_MAX_SECONDS
+from ..text import MAX_TRANSCRIPT_CHARS
 
 
 def default_workers() -> int:
@@ -37,6 +38,17 @@ class ServerSettings(BaseSettings):
     engine: Literal["onnx", "torch"] = "onnx"
     max_audio_seconds: float = Field(DEFAULT_MAX_SECONDS, gt=0)
     max_upload_bytes: int = Field(32 * 1024 * 1024, gt=0, description="audio file size limit (413 above it)")
+    max_text_chars: int = Field(MAX_TRANSCRIPT_CHARS, ge=1, le=MAX_TRANSCRIPT_CHARS,
+                                description="longest transcript accepted (400 invalid-text above it)")  # fmt: skip
+
+    # --- slow clients: none may hold a connection or a worker for long ---
+    body_timeout_seconds: float = Field(
+        15.0, gt=0, description="longest wait for the next chunk of a request body (408 when it does not come)"
+    )
+    idle_timeout_seconds: float = Field(5.0, gt=0, description="an idle keep-alive connection is closed after this")
+    head_timeout_seconds: float = Field(
+        10.0, gt=0, description="longest wait for a request's headers (uvicorn alone waits forever: slowloris)"
+    )
 
     # --- the worker pool ---
     workers: int = Field(default_factory=default_workers, ge=1, description="parallel preprocessing workers")
@@ -62,6 +74,15 @@ class ServerSettings(BaseSettings):
     api_keys: Annotated[list[SecretStr], NoDecode] = Field(
         default_factory=list, description="bearer keys; when set, every route but /healthz and /readyz needs one"
     )
+    api_keys_file: Path | None = Field(
+        None, description="a file of bearer keys, one per line (# comments and blank lines ignored), added to api_keys"
+    )
+
+    # --- logs ---
+    log_format: Literal["text", "json"] = Field(
+        "text", description="json: one JSON object per line with request ids (speechmesh serve's default)"
+    )
+    log_level: str = Field("INFO", description="the root logger's level")
 
     @field_validator("cors_origins", "api_keys", mode="before")
     @classmethod
@@ -74,6 +95,29 @@ class ServerSettings(BaseSettings):
                 return json.loads(text)
             return [part.strip() for part in text.split(",") if part.strip()]
         return value
+
+    def all_api_keys(self) -> list[bytes]:
+        """The keys of ``api_keys`` and of ``api_keys_file``, as bytes for a constant-time compare."""
+        keys = [k.get_secret_value().strip() for k in self.api_keys]
+        if self.api_keys_file is not None:
+            keys += read_api_keys_file(self.api_keys_file)
+        return [k.encode() for k in dict.fromkeys(keys) if k]
+
+    def uvicorn_options(self) -> dict:
+        """Keyword arguments of ``uvicorn.run`` for these settings: idle keep-alive timeout, graceful shutdown, and
+        logging left to ``configure_logging`` (no uvicorn log config, no uvicorn access log: the app logs access)."""
+        from .app import head_timeout_protocol
+
+        return {
+            "http": head_timeout_protocol(self.head_timeout_seconds),
+            "host": self.host,
+            "port": self.port,
+            "timeout_keep_alive": max(1, round(self.idle_timeout_seconds)),
+            "timeout_graceful_shutdown": int(self.graceful_shutdown_seconds) or None,
+            "log_config": None,
+            "access_log": False,
+            "log_level": self.log_level.lower(),
+        }
 
     def pipeline_settings(self):
         from ..pipeline import PipelineSettings
@@ -100,3 +144,19 @@ class ServerSettings(BaseSettings):
             request_timeout=self.request_timeout,
             warmup=self.warmup,
         )
+
+
+def read_api_keys_file(path: Path) -> list[str]:
+    """Bearer keys from a file: one per line; blank lines and lines starting with ``#`` are skipped."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"cannot read the API keys file {str(path)!r} ({exc}); give a UTF-8 file, one key a line.") from None
+    keys = [line.strip() for line in text.splitlines()]
+    keys = [k for k in keys if k and not k.startswith("#")]
+    bad = [i + 1 for i, k in enumerate(keys) if any(ch.isspace() for ch in k)]
+    if bad:
+        raise ValueError(f"the API keys file {str(path)!r} has keys with spaces inside (key {bad[0]}); one key a line.")
+    if not keys:
+        raise ValueError(f"the API keys file {str(path)!r} holds no keys; write one key a line, or do not give the file.")
+    return keys
