@@ -1,0 +1,154 @@
+"""StreamAnimate latency and capacity against a real `speechmesh serve` process (the bundled model by default).
+
+For N concurrent streams (real clips of ../shared/speech, looped, 20 ms PCM16 chunks at real-time pace) it reports:
+
+* first-frame latency: from sending the first audio chunk to receiving the first frame;
+* per-frame latency: from the moment a frame could be final (its own audio and the lookahead were sent) to its
+  arrival, p50 / p99, i.e. the compute and queueing on top of the lookahead;
+* whether the streams kept up: p99 per-frame latency under 250 ms and every status within 1 s of the end;
+* the server's CPU (user + system seconds per second, from /proc), on a 2-core machine.
+
+    .venv/bin/python benchmarks/grpc_streaming.py --streams 1 4 8 16 24 --seconds 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import csv
+import os
+import platform
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import grpc
+import numpy as np
+import soundfile as sf
+
+ROOT = Path(__file__).resolve().parents[1]
+SPEECH = ROOT.parent / "shared" / "speech"
+sys.path.insert(0, str(ROOT / "service"))
+from speechmesh.server.proto import load  # noqa: E402
+
+pb2, pb2_grpc = load()
+CHUNK_S = 0.02
+KEEP_UP_P99 = 0.25
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def clip_audio(seconds: float, offset: int) -> np.ndarray:
+    with open(SPEECH / "manifest.tsv") as f:
+        files = [r["file"] for r in csv.DictReader(f, delimiter="\t")]
+    parts, total, k = [], 0, offset
+    while total < seconds * 16000:
+        x, rate = sf.read(str(SPEECH / files[k % len(files)]), dtype="int16")
+        assert rate == 16000
+        parts.append(x)
+        total += len(x)
+        k += 1
+    return np.concatenate(parts)[: int(seconds * 16000)]
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+async def one_stream(stub, audio: np.ndarray, lookahead: float, backend: int) -> dict:
+    sent_at: list[float] = []  # time each chunk was sent
+    step = int(CHUNK_S * 16000)
+
+    async def gen():
+        yield pb2.StreamAnimateRequest(config=pb2.StreamConfig(sample_rate=16000, lookahead_seconds=lookahead,
+                                                               backend=backend))  # fmt: skip
+        start = time.monotonic()
+        for k, i in enumerate(range(0, len(audio), step)):
+            await asyncio.sleep(max(0.0, start + k * CHUNK_S - time.monotonic()))
+            sent_at.append(time.monotonic())
+            yield pb2.StreamAnimateRequest(audio=pb2.AudioChunk(data=audio[i : i + step].tobytes()))
+        sent_at.append(time.monotonic())
+        yield pb2.StreamAnimateRequest(end=pb2.EndOfStream())
+
+    fps, latencies, first, status, end_sent = 25.0, [], None, None, None
+    async for r in stub.StreamAnimate(gen(), timeout=600):
+        now = time.monotonic()
+        kind = r.WhichOneof("message")
+        if kind == "header":
+            fps = r.header.fps
+        elif kind == "frames":
+            if first is None:
+                first = now - sent_at[0]
+            for f in r.frames.frames:
+                need = min((f.index + 1) / fps + lookahead, len(audio) / 16000)  # audio seconds it waits for
+                chunk = min(int(np.ceil(need / CHUNK_S)) - 1, len(sent_at) - 1)
+                latencies.append(now - sent_at[max(chunk, 0)])
+        else:
+            status, end_sent = r.status, sent_at[-1]
+            tail = now - end_sent
+    return {"first": first, "lat": np.array(latencies), "tail": tail, "frames": status.frame_count,
+            "windows": status.windows}  # fmt: skip
+
+
+async def run_level(address: str, n: int, seconds: float, lookahead: float, backend: int) -> list[dict]:
+    async with grpc.aio.insecure_channel(address) as channel:
+        stub = pb2_grpc.AnimatorStub(channel)
+        tasks = []
+        for k in range(n):
+            tasks.append(asyncio.create_task(one_stream(stub, clip_audio(seconds, k), lookahead, backend)))
+            await asyncio.sleep(0.37 / max(1, n))  # staggered starts, as real callers arrive
+        return await asyncio.gather(*tasks)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--streams", type=int, nargs="+", default=[1, 4, 8, 16, 24])
+    ap.add_argument("--seconds", type=float, default=10.0, help="audio per stream")
+    ap.add_argument("--lookahead", type=float, default=0.3)
+    ap.add_argument("--backend", choices=["model", "procedural"], default="model")
+    ap.add_argument("--model-dir", default=None)
+    args = ap.parse_args()
+    port, grpc_port = free_port(), free_port()
+    cmd = [sys.executable, "-m", "speechmesh.cli", "serve", "--port", str(port), "--grpc-port", str(grpc_port),
+           "--workers", "1", "--prepare-mode", "thread", "--log-format", "text"]  # fmt: skip
+    if args.model_dir:
+        cmd += ["--model-dir", args.model_dir]
+    server = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    address = f"127.0.0.1:{grpc_port}"
+    backend = pb2.BACKEND_MODEL if args.backend == "model" else pb2.BACKEND_PROCEDURAL
+    try:
+        with grpc.insecure_channel(address) as ch:
+            grpc.channel_ready_future(ch).result(timeout=180)
+        asyncio.run(run_level(address, 1, 2.0, args.lookahead, backend))  # warm: text model, first session runs
+        print(f"# {platform.node()} {os.cpu_count()} cores, {platform.processor() or platform.machine()}; "
+              f"backend {args.backend}, lookahead {args.lookahead} s, {args.seconds:g} s per stream, {CHUNK_S * 1e3:.0f} ms chunks")  # fmt: skip
+        print("| streams | first frame p50 / max (ms) | frame latency p50 / p99 (ms) | end→status max (ms) | "
+              "server CPU (cores) | kept up |")  # fmt: skip
+        print("|---|---|---|---|---|---|")
+        for n in args.streams:
+            c0, t0 = cpu_seconds(server.pid), time.monotonic()
+            results = asyncio.run(run_level(address, n, args.seconds, args.lookahead, backend))
+            cpu = (cpu_seconds(server.pid) - c0) / (time.monotonic() - t0)
+            firsts = np.array([r["first"] for r in results])
+            lat = np.concatenate([r["lat"] for r in results])
+            # the latency beyond the lookahead: frame latency measures from the moment the frame's audio and
+            # lookahead were sent, so it is the compute and queueing alone
+            p50, p99 = np.percentile(lat, 50), np.percentile(lat, 99)
+            tail = max(r["tail"] for r in results)
+            ok = p99 < KEEP_UP_P99 and tail < 1.0
+            print(f"| {n} | {1e3 * np.median(firsts):.0f} / {1e3 * firsts.max():.0f} | {1e3 * p50:.0f} / {1e3 * p99:.0f} "
+                  f"| {1e3 * tail:.0f} | {cpu:.2f} | {'yes' if ok else 'no'} |", flush=True)  # fmt: skip
+    finally:
+        server.terminate()
+        server.wait(30)
+
+
+if __name__ == "__main__":
+    main()
