@@ -42,17 +42,23 @@ def test_node_tests_pass_against_a_live_server(built):
 
 
 def test_types_match_the_live_openapi_schema(built, tmp_path):
-    """The committed src/openapi.d.ts is what openapi-typescript makes of the server's schema now, and the client
-    compiles against it. After an API change: `npm run openapi` with the server running (SPEECHMESH_OPENAPI=url)."""
+    """The committed src/openapi.d.ts is what openapi-typescript makes of the server's schema now (and the build
+    compiled the client against it). After an API change: `npm run openapi` with the server running."""
     schema = tmp_path / "openapi.json"
     schema.write_text(httpx.get(f"{live_server().url}/openapi.json", timeout=30).text)
     src = tmp_path / "src"
     shutil.copytree(TS / "src", src)
     run([str(TS / "node_modules" / ".bin" / "openapi-typescript"), str(schema), "-o", str(src / "openapi.d.ts")])
-    shutil.copy(TS / "tsconfig.json", tmp_path / "tsconfig.json")
-    # the client against the fresh types: fails when a field, format or problem kind it relies on has gone
-    run([str(TS / "node_modules" / ".bin" / "tsc"), "-p", str(tmp_path / "tsconfig.json"), "--noEmit"])
     fresh, committed = (src / "openapi.d.ts").read_text(), (TS / "src" / "openapi.d.ts").read_text()
-    assert fresh == committed, ("clients/typescript/src/openapi.d.ts is out of date with the server's schema: "
-                                "regenerate it with `SPEECHMESH_OPENAPI=http://HOST:PORT/openapi.json npm run openapi` "
-                                "in clients/typescript")  # fmt: skip
+    if fresh == committed:
+        return  # the `built` fixture compiled the client against exactly these types
+    # out of date: say whether the client still compiles against the new schema (a breaking change if not)
+    shutil.copy(TS / "tsconfig.json", tmp_path / "tsconfig.json")
+    check = subprocess.run([str(TS / "node_modules" / ".bin" / "tsc"), "-p", str(tmp_path / "tsconfig.json"),
+                            "--noEmit"], cwd=TS, capture_output=True, text=True, timeout=300)  # fmt: skip
+    verdict = (
+        "the client still compiles" if check.returncode == 0 else f"the client no longer compiles:\n{check.stdout}"
+    )
+    pytest.fail("clients/typescript/src/openapi.d.ts is out of date with the server's schema "
+                f"({verdict}); regenerate it in clients/typescript with the server running: "
+                "`SPEECHMESH_OPENAPI=http://HOST:PORT/openapi.json npm run openapi`")  # fmt: skip
