@@ -170,16 +170,15 @@ def test_the_image_requirements_drop_cuda_and_test_tools_but_nothing_the_service
     assert {"onnxruntime", "fastapi", "uvicorn", "grpcio", "pocketsphinx", "prometheus-client"} <= kept
     assert rr.torch_version(lock) == re.search(r"^torch==([^+\s]+)", lock, re.M)[1]
     # every dropped package: nothing kept requires it (torch's own needs come from the CPU wheel)
-    for name in sorted(every - kept - {"torch"}):
-        for dist in importlib.metadata.distributions():
-            owner = rr.normalize(dist.metadata["Name"])
-            if owner not in kept:
-                continue
+    required: dict[str, str] = {}
+    for dist in importlib.metadata.distributions():
+        owner = rr.normalize(dist.metadata["Name"])
+        if owner in kept:
             for req in dist.requires or []:
-                if "extra ==" in req:
-                    continue
-                assert rr.normalize(re.split(r"[\s;<>=!~\[(]", req, maxsplit=1)[0]) != name, \
-                    f"{owner} requires {name}, which the image drops"  # fmt: skip
+                if "extra ==" not in req:
+                    required[rr.normalize(re.split(r"[\s;<>=!~\[(]", req, maxsplit=1)[0])] = owner
+    needed = {name: required[name] for name in every - kept - {"torch"} if name in required}
+    assert not needed, f"the image drops packages that kept ones require: {needed}"
     assert rr.main(["--torch"]) == 2  # no lock given: usage, not a traceback
 
 
