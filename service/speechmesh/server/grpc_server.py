@@ -85,9 +85,13 @@ def status_code(exc: SpeechmeshError) -> grpc.StatusCode:
 class _Failure(Exception):
     """An error already turned into a gRPC status."""
 
-    def __init__(self, code: grpc.StatusCode, message: str) -> None:
+    def __init__(self, code: grpc.StatusCode, message: str, kind: str = "") -> None:
         super().__init__(message)
-        self.code, self.message = code, message
+        self.code, self.message, self.kind = code, message, kind
+
+    def metadata(self, request_id: str) -> tuple[tuple[str, str], ...]:
+        """Trailing metadata: the problem kind REST puts in problem+json, so clients tell errors apart alike."""
+        return (("speechmesh-kind", self.kind), ("x-request-id", request_id)) if self.kind else (("x-request-id", request_id),)
 
 
 def _failure(exc: BaseException, request_id: str, metrics: Metrics) -> _Failure:
@@ -96,9 +100,10 @@ def _failure(exc: BaseException, request_id: str, metrics: Metrics) -> _Failure:
     if isinstance(exc, SpeechmeshError):
         if isinstance(exc, (QueueFullError, PoolClosedError)):
             metrics.rejected.labels(exc.kind).inc()
-        return _Failure(status_code(exc), exc.detail)
+        return _Failure(status_code(exc), exc.detail, exc.kind)
     log.error("unhandled error in gRPC request %s", request_id, exc_info=exc)
-    return _Failure(grpc.StatusCode.INTERNAL, f"an internal error occurred; report the request id {request_id}.")
+    return _Failure(grpc.StatusCode.INTERNAL, f"an internal error occurred; report the request id {request_id}.",
+                    "internal-error")
 
 
 def _request_id(context: grpc.aio.ServicerContext) -> str:
@@ -177,10 +182,10 @@ class ApiKeyInterceptor(grpc.aio.ServerInterceptor):
         message = "this server needs an API key: send metadata `authorization: Bearer <key>`."
 
         async def deny(request: Any, context: grpc.aio.ServicerContext) -> None:
-            await context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
+            await context.abort(grpc.StatusCode.UNAUTHENTICATED, message, (("speechmesh-kind", "unauthorized"),))
 
         async def deny_stream(request: Any, context: grpc.aio.ServicerContext):
-            await context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
+            await context.abort(grpc.StatusCode.UNAUTHENTICATED, message, (("speechmesh-kind", "unauthorized"),))
             yield  # pragma: no cover - makes this an async generator, as streaming handlers are
 
         if handler.unary_unary:
@@ -320,7 +325,7 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
                 raise
             failure = _failure(exc, request_id, self.metrics)
             code = failure.code
-            await context.abort(failure.code, failure.message)
+            await context.abort(failure.code, failure.message, failure.metadata(request_id))
         finally:
             self._observe("Animate", code, started)
 
@@ -398,7 +403,7 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
                 raise
             failure = _failure(exc, request_id, self.metrics)
             code = failure.code
-            await context.abort(failure.code, failure.message)
+            await context.abort(failure.code, failure.message, failure.metadata(request_id))
         finally:
             self.streams -= 1
             self._observe("StreamAnimate", code, started)
