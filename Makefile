@@ -6,9 +6,12 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 APT_PACKAGES := espeak-ng festival festvox-kallpc16k festvox-kdlpc16k festvox-us-slt-hts sox nginx chromium
+# Without recommends (docker-compose would pull in a whole Docker engine): only `docker-compose config` is run.
+APT_LEAN := docker-compose
 APT_STAMP := .cache/apt.stamp
 
 .PHONY: test run lint deps apt clean lock
+RUFF_PATHS := service tests benchmarks clients deploy
 
 $(APT_STAMP): Makefile
 	@missing=""; for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
@@ -17,15 +20,21 @@ $(APT_STAMP): Makefile
 	  SUDO=""; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
 	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; \
 	fi
+	@missing=""; for p in $(APT_LEAN); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing apt packages (no recommends):$$missing"; \
+	  SUDO=""; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends $$missing; \
+	fi
 	@mkdir -p .cache && touch $@
 
 apt: $(APT_STAMP)
 
-$(STAMP): pyproject.toml requirements.lock
+$(STAMP): pyproject.toml requirements.lock clients/python/pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -r requirements.lock
-	$(PY) -m pip install -q --no-deps -e .
+	$(PY) -m pip install -q --no-deps -e . -e clients/python
 	@touch $@
 
 JS_STAMP := tests/js/node_modules/.installed
@@ -33,18 +42,23 @@ $(JS_STAMP): tests/js/package-lock.json
 	npm ci --prefix tests/js --no-audit --no-fund
 	@touch $@
 
-deps: apt $(STAMP) $(JS_STAMP)
+TS_STAMP := clients/typescript/node_modules/.installed
+$(TS_STAMP): clients/typescript/package-lock.json
+	npm ci --prefix clients/typescript --no-audit --no-fund
+	@touch $@
+
+deps: apt $(STAMP) $(JS_STAMP) $(TS_STAMP)
 
 # Re-resolve the lock from pyproject's lower bounds (run by a developer, never by CI).
 lock:
 	$(PY) -m pip freeze --exclude-editable | grep -v '^speechmesh' > requirements.lock
 
 lint: deps
-	$(VENV)/bin/ruff check service tests benchmarks
-	$(VENV)/bin/ruff format --check service tests benchmarks
+	$(VENV)/bin/ruff check $(RUFF_PATHS)
+	$(VENV)/bin/ruff format --check $(RUFF_PATHS)
 
 test: deps
-	$(VENV)/bin/ruff check service tests benchmarks
+	$(VENV)/bin/ruff check $(RUFF_PATHS)
 	$(VENV)/bin/python -m pytest -q
 
 run: deps
