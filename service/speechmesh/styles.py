@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -29,7 +30,7 @@ def style_vector(styles: Sequence[str], spec: StyleSpec = None) -> np.ndarray:
         if text.startswith("{"):
             try:
                 spec = json.loads(text)
-            except json.JSONDecodeError as exc:
+            except (ValueError, RecursionError) as exc:  # also nested too deep, an integer of 4300+ digits
                 raise UnknownStyleError(f"style mix is not valid JSON ({exc}); send e.g. {{\"{styles[0]}\": 1.0}}.") from None
         else:
             return _one_hot(styles, text)
@@ -37,8 +38,8 @@ def style_vector(styles: Sequence[str], spec: StyleSpec = None) -> np.ndarray:
         raise UnknownStyleError("a style mix must be a non-empty JSON object of style name → weight.")
     vec = np.zeros(n, dtype=np.float32)
     for name, weight in spec.items():
-        if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not np.isfinite(weight):
-            raise UnknownStyleError(f"style weight for {name!r} must be a number, got {weight!r}.")
+        if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not math.isfinite(_as_float(weight)):
+            raise UnknownStyleError(f"style weight for {name!r} must be a finite number, got {weight!r:.40}.")
         if weight < 0:
             raise UnknownStyleError(f"style weight for {name!r} is negative ({weight}); mix weights must be ≥ 0.")
         vec += float(weight) * _one_hot(styles, str(name))
@@ -46,6 +47,13 @@ def style_vector(styles: Sequence[str], spec: StyleSpec = None) -> np.ndarray:
     if abs(total - 1.0) > 1e-3:
         raise UnknownStyleError(f"style mix weights sum to {total:.4f}; they must sum to 1.")
     return vec / total
+
+
+def _as_float(weight: float) -> float:
+    try:
+        return float(weight)
+    except OverflowError:  # an integer too large for a float
+        return math.inf
 
 
 def _one_hot(styles: Sequence[str], name: str) -> np.ndarray:

@@ -54,7 +54,7 @@ def parse_words(value: str | bytes | Sequence[dict], duration: float | None = No
     if isinstance(value, (str, bytes)):
         try:
             value = json.loads(value)
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        except (ValueError, RecursionError) as exc:  # also not UTF-8, nested too deep, an integer of 4300+ digits
             raise InvalidWordsError(
                 f"`words` is not valid JSON ({exc}); send a list like "
                 '[{"word": "hello", "start": 0.1, "end": 0.4}].'
@@ -77,7 +77,7 @@ def parse_words(value: str | bytes | Sequence[dict], duration: float | None = No
             raise InvalidWordsError(f"words[{i}].word must be a non-empty string.")
         try:
             start, end = float(item["start"]), float(item["end"])
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):  # OverflowError: an integer too large for a float
             raise InvalidWordsError(f"words[{i}] start and end must be numbers of seconds.") from None
         if isinstance(item["start"], bool) or isinstance(item["end"], bool):
             raise InvalidWordsError(f"words[{i}] start and end must be numbers of seconds.")

@@ -359,8 +359,8 @@ async def read_animate(request: Request, max_upload_bytes: int, *, body_timeout:
         body = await body_request.body()
         try:
             doc = json.loads(body)
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise InvalidFieldError(f"the body is not valid JSON ({exc}).") from None
+        except (ValueError, RecursionError) as exc:  # also not UTF-8, nested too deep, an integer of 4300+ digits
+            raise InvalidFieldError(f"the body is not valid JSON ({str(exc)[:200]}).") from None
         if not isinstance(doc, dict):
             raise InvalidFieldError("the JSON body must be an object with `audio` (base64) and the options.")
         if not doc.get("audio"):
@@ -783,7 +783,9 @@ WEB_DIR = Path(__file__).parent / "web"  # the built web demo (clients/web, `mak
 def _mount_web_demo(app: FastAPI) -> None:
     """The web demo at ``/`` when it is built; otherwise ``/`` says how to build it."""
     if (WEB_DIR / "index.html").exists():
-        app.mount("/", StaticFiles(directory=WEB_DIR, html=True), name="web")
+        # the router's fallback, not a mount at "/": a mount would answer every path, so OPTIONS /v1/animate got the
+        # files' 405 (Allow: GET, HEAD) instead of the route's (Allow: POST)
+        app.router.default = StaticFiles(directory=WEB_DIR, html=True)
         return
 
     @app.get("/", include_in_schema=False)

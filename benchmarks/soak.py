@@ -1,0 +1,239 @@
+"""Bounded soak of a real `speechmesh serve` on loopback: mixed REST and gRPC Animate calls on the real clips at a
+fixed concurrency for a fixed time. Reports every status (the target: zero 5xx), p50/p95/p99 latency per protocol,
+and the server's memory (RSS of the server and all its worker processes) sampled over time, with the slope of a
+least-squares line after warm-up (flat: no leak).
+
+    python benchmarks/soak.py --minutes 10 --concurrency 32 [--model-dir DIR] [--json out.json]
+
+gRPC calls are mixed in when service/speechmesh/server/grpc_server.py imports; otherwise REST only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import collections
+import json
+import os
+import random
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from rest_common import clips, model_dir  # noqa: E402
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def tree_rss_bytes(pid: int) -> int:
+    """RSS of a process and all its descendants (the forkserver and its preprocessing workers), from /proc."""
+    children: dict[int, list[int]] = collections.defaultdict(list)
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children[ppid].append(int(entry.name))
+    total, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        todo.extend(children.get(p, []))
+        try:
+            for line in Path(f"/proc/{p}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1]) * 1024
+        except OSError:
+            pass
+    return total
+
+
+def grpc_available() -> bool:
+    try:
+        import speechmesh.server.grpc_server  # noqa: F401
+    except Exception:  # noqa: BLE001 - any failure to import means: REST only
+        return False
+    return True
+
+
+def start_server(port: int, grpc_port: int, model: Path, workers: int, log_path: Path) -> subprocess.Popen:
+    env = {**os.environ, "SPEECHMESH_LOG_FORMAT": "json"}
+    cmd = [sys.executable, "-m", "speechmesh.cli", "serve", "--port", str(port), "--grpc-port", str(grpc_port),
+           "--model-dir", str(model), "--workers", str(workers), "--prepare-mode", "process"]  # fmt: skip
+    return subprocess.Popen(cmd, stdout=log_path.open("w"), stderr=subprocess.STDOUT, env=env)
+
+
+async def wait_ready(base: str, proc: subprocess.Popen, seconds: float = 300) -> None:
+    import httpx2 as httpx
+
+    end = time.monotonic() + seconds
+    async with httpx.AsyncClient() as client:
+        while time.monotonic() < end:
+            if proc.poll() is not None:
+                raise SystemExit("the server exited before it was ready")
+            try:
+                if (await client.get(f"{base}/readyz", timeout=2)).status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            await asyncio.sleep(0.3)
+    raise SystemExit("the server did not become ready")
+
+
+class Soak:
+    def __init__(self, base: str, grpc_target: str | None, seconds: float, concurrency: int, seed: int) -> None:
+        self.base, self.grpc_target, self.seconds, self.concurrency = base, grpc_target, seconds, concurrency
+        self.rng = random.Random(seed)
+        self.clips = [(p.read_bytes(), text, dur) for p, text, dur in clips()]
+        self.latency: dict[str, list[float]] = collections.defaultdict(list)
+        self.statuses: collections.Counter = collections.Counter()
+        self.errors: list[str] = []
+
+    async def rest_call(self, client, audio: bytes, text: str) -> str:
+        r = await client.post(f"{self.base}/v1/animate", files={"audio": ("clip.wav", audio, "audio/wav")},
+                              data={"text": text, "format": "json", "content": "weights"}, timeout=120)  # fmt: skip
+        if r.status_code >= 500 and len(self.errors) < 20:
+            self.errors.append(f"REST {r.status_code}: {r.text[:300]}")
+        return str(r.status_code)
+
+    async def grpc_call(self, stub, pb2, audio: bytes, text: str) -> str:
+        import grpc
+
+        try:
+            await stub.Animate(pb2.AnimateRequest(audio=audio, text=text, content=pb2.CONTENT_WEIGHTS), timeout=120)
+            return "OK"
+        except grpc.aio.AioRpcError as exc:
+            if exc.code() != grpc.StatusCode.OK and len(self.errors) < 20:
+                self.errors.append(f"gRPC {exc.code().name}: {exc.details()}")
+            return exc.code().name
+
+    async def worker(self, end: float, client, stub, pb2) -> None:
+        while time.monotonic() < end:
+            audio, text, _ = self.rng.choice(self.clips)
+            use_grpc = stub is not None and self.rng.random() < 0.5
+            t0 = time.perf_counter()
+            try:
+                status = await (self.grpc_call(stub, pb2, audio, text) if use_grpc
+                                else self.rest_call(client, audio, text))  # fmt: skip
+            except Exception as exc:  # noqa: BLE001 - a transport failure is a result to count, not a crash
+                status = f"transport-{type(exc).__name__}"
+                if len(self.errors) < 20:
+                    self.errors.append(f"{'gRPC' if use_grpc else 'REST'} {exc!r}")
+            proto = "grpc" if use_grpc else "rest"
+            self.statuses[(proto, status)] += 1
+            if status in ("200", "OK"):
+                self.latency[proto].append(time.perf_counter() - t0)
+
+    async def run(self) -> None:
+        import httpx2 as httpx
+
+        end = time.monotonic() + self.seconds
+        limits = httpx.Limits(max_connections=self.concurrency, max_keepalive_connections=self.concurrency)
+        async with httpx.AsyncClient(limits=limits) as client:
+            stub = pb2 = channel = None
+            if self.grpc_target:
+                import grpc
+
+                from speechmesh.server.proto import load
+
+                pb2, pb2_grpc = load()
+                channel = grpc.aio.insecure_channel(self.grpc_target,
+                                                    options=[("grpc.max_receive_message_length", 64 << 20)])
+                stub = pb2_grpc.AnimatorStub(channel)
+            try:
+                await asyncio.gather(*(self.worker(end, client, stub, pb2) for _ in range(self.concurrency)))
+            finally:
+                if channel is not None:
+                    await channel.close()
+
+
+def percentiles(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {}
+    a = np.asarray(values)
+    return {"n": len(values), "p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95)),
+            "p99": float(np.percentile(a, 99)), "max": float(a.max())}  # fmt: skip
+
+
+def rss_slope(samples: list[tuple[float, int]], warmup_fraction: float = 0.2) -> dict[str, float]:
+    """MiB per minute of a least-squares line through the samples after the first ``warmup_fraction`` of the run."""
+    t = np.array([s[0] for s in samples])
+    rss = np.array([s[1] for s in samples]) / 2**20
+    keep = t >= t[0] + warmup_fraction * (t[-1] - t[0])
+    slope = float(np.polyfit(t[keep] / 60.0, rss[keep], 1)[0]) if keep.sum() >= 3 else float("nan")
+    return {"start_mib": float(rss[0]), "after_warmup_mib": float(rss[keep][0]), "end_mib": float(rss[-1]),
+            "max_mib": float(rss.max()), "slope_mib_per_min": slope, "samples": int(len(rss))}  # fmt: skip
+
+
+async def sample_rss(pid: int, end: float, every: float, out: list[tuple[float, int]]) -> None:
+    start = time.monotonic()
+    while time.monotonic() < end:
+        out.append((time.monotonic() - start, tree_rss_bytes(pid)))
+        await asyncio.sleep(every)
+    out.append((time.monotonic() - start, tree_rss_bytes(pid)))
+
+
+async def main_async(args: argparse.Namespace) -> dict:
+    model, model_desc = model_dir(args.model_dir)
+    port, grpc_port = free_port(), (free_port() if grpc_available() and not args.rest_only else 0)
+    log_path = Path(args.log or "/tmp/speechmesh-soak-server.log")
+    proc = start_server(port, grpc_port, model, args.workers, log_path)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        await wait_ready(base, proc)
+        soak = Soak(base, f"127.0.0.1:{grpc_port}" if grpc_port else None, args.minutes * 60, args.concurrency,
+                    args.seed)  # fmt: skip
+        samples: list[tuple[float, int]] = []
+        end = time.monotonic() + args.minutes * 60
+        await asyncio.gather(soak.run(), sample_rss(proc.pid, end, args.sample_seconds, samples))
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    five_xx = sum(n for (proto, status), n in soak.statuses.items()
+                  if (proto == "rest" and status.startswith("5")) or status in ("INTERNAL", "UNKNOWN")
+                  or status.startswith("transport"))  # fmt: skip
+    total = sum(soak.statuses.values())
+    return {
+        "minutes": args.minutes, "concurrency": args.concurrency, "workers": args.workers, "model": model_desc,
+        "grpc": bool(grpc_port), "cpus": os.cpu_count(), "requests": total,
+        "throughput_rps": total / (args.minutes * 60), "server_errors": five_xx,
+        "statuses": {f"{p} {s}": n for (p, s), n in sorted(soak.statuses.items())},
+        "latency_s": {proto: percentiles(v) for proto, v in soak.latency.items()},
+        "rss": rss_slope(samples), "rss_samples": samples, "errors": soak.errors,
+    }  # fmt: skip
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--minutes", type=float, default=10.0)
+    p.add_argument("--concurrency", type=int, default=32)
+    p.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1))
+    p.add_argument("--model-dir")
+    p.add_argument("--rest-only", action="store_true")
+    p.add_argument("--sample-seconds", type=float, default=5.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--log", help="the server's log file (default /tmp/speechmesh-soak-server.log)")
+    p.add_argument("--json", help="write the full result here")
+    args = p.parse_args()
+    result = asyncio.run(main_async(args))
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=1))
+    shown = {k: v for k, v in result.items() if k != "rss_samples"}
+    print(json.dumps(shown, indent=1))
+    sys.exit(1 if result["server_errors"] else 0)
+
+
+if __name__ == "__main__":
+    main()

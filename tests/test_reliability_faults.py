@@ -1,0 +1,118 @@
+"""Faults, for real: a preprocessing process killed (SIGKILL) mid-request or while idle, a request past its
+deadline, and shutdown while requests are in flight, through the HTTP app over a process-mode worker pool."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+
+import pytest
+from starlette.testclient import TestClient
+
+from speechmesh.pipeline import AnimateRequest
+from speechmesh.server.app import create_app
+from speechmesh.server.pool import RequestTimeoutError
+from test_server_support import server_settings, speech_clips
+
+CLIPS = speech_clips()
+SHORT, LONGEST = CLIPS[0], CLIPS[-1]
+
+
+@pytest.fixture(scope="module")
+def served():
+    """One preprocessing process, so a request held by it is the only one and a kill hits exactly that one."""
+    app = create_app(server_settings(prepare_mode="process", workers=1, warmup=False, max_batch_wait=0.0))
+    with TestClient(app, raise_server_exceptions=False) as client:
+        yield client, app.state.pool
+
+
+def post(client, clip, **data):
+    path, text, _ = clip
+    return client.post("/v1/animate", files={"audio": (path.name, path.read_bytes(), "audio/wav")},
+                       data={"text": text, "format": "json", "content": "weights", **data})  # fmt: skip
+
+
+def wait_until(predicate, seconds: float = 60) -> None:
+    end = time.monotonic() + seconds
+    while not predicate():
+        assert time.monotonic() < end, "timed out waiting"
+        time.sleep(0.01)
+
+
+def test_a_worker_killed_mid_request_fails_it_fast_with_503_and_is_replaced(served):
+    client, pool = served
+    assert post(client, SHORT).status_code == 200  # the process is up and warm
+    [pid] = pool.worker_pids()
+    crashes = pool.stats.crashes
+    result: list = []
+    t = threading.Thread(target=lambda: result.append(post(client, LONGEST)))
+    t.start()
+    wait_until(lambda: pool.depths()["preparing"] == 1)
+    time.sleep(0.2)  # inside the alignment
+    os.kill(pid, signal.SIGKILL)
+    killed = time.monotonic()
+    t.join(timeout=60)
+    r = result[0]
+    assert r.status_code == 503 and r.headers["content-type"] == "application/problem+json"
+    assert r.json()["kind"] == "worker-crashed" and "send the request again" in r.json()["detail"]
+    assert int(r.headers["retry-after"]) >= 1
+    assert time.monotonic() - killed < 30  # failed when the process died, not at the 60 s deadline
+    assert pool.stats.crashes == crashes + 1
+    ok = post(client, SHORT)
+    assert ok.status_code == 200 and ok.json()["frame_count"] == round(SHORT[2] * 25)
+    assert pool.worker_pids() and pid not in pool.worker_pids()
+    assert pool.depths() == {"prepare_queue": 0, "preparing": 0, "batch_queue": 0, "pending": 0}
+
+
+def test_a_worker_that_dies_while_idle_is_replaced_before_the_next_request(served):
+    client, pool = served
+    [pid] = pool.worker_pids()
+    os.kill(pid, signal.SIGKILL)
+    wait_until(lambda: pid not in pool.worker_pids())
+    r = post(client, SHORT)  # reaches a new process instead of failing on the broken pool
+    assert r.status_code == 200 and r.json()["frame_count"] == round(SHORT[2] * 25)
+    glb = client.post("/v1/animate", files={"audio": ("a.wav", SHORT[0].read_bytes(), "audio/wav")},
+                      data={"text": SHORT[1], "format": "glb"})  # fmt: skip
+    assert glb.status_code == 200 and glb.content[:4] == b"glTF"  # encoding runs on the new processes too
+    # the same after a death while idle, when the next call is an encode (weights-free glb goes to a process)
+    [pid] = pool.worker_pids()
+    os.kill(pid, signal.SIGKILL)
+    wait_until(lambda: pid not in pool.worker_pids())
+    glb = client.post("/v1/animate", files={"audio": ("a.wav", SHORT[0].read_bytes(), "audio/wav")},
+                      data={"text": SHORT[1], "format": "glb"})  # fmt: skip
+    assert glb.status_code in (200, 503), glb.text
+    assert post(client, SHORT).status_code == 200
+
+
+def test_a_request_past_its_deadline_releases_its_place_and_its_worker(served):
+    _, pool = served
+    path, text, _ = LONGEST
+    skipped = pool.stats.skipped["model"]
+    with pytest.raises(RequestTimeoutError, match="deadline"):
+        pool.run(AnimateRequest(audio=path.read_bytes(), text=text), timeout=0.3)
+    assert pool.depths()["pending"] == 0  # its place in the queue is free at once
+    wait_until(lambda: pool.depths() == {"prepare_queue": 0, "preparing": 0, "batch_queue": 0, "pending": 0})
+    wait_until(lambda: pool.stats.skipped["model"] == skipped + 1)  # its prepared features never reached the model
+    assert pool.stats.dropped["timeout"] >= 1
+
+
+def test_shutdown_finishes_in_flight_requests_and_refuses_new_ones(served):
+    """Runs last: it closes the pool (as the app's lifespan does on SIGTERM)."""
+    client, pool = served
+    results: list = []
+    threads = [threading.Thread(target=lambda: results.append(post(client, CLIPS[1]))) for _ in range(2)]
+    for t in threads:
+        t.start()
+    wait_until(lambda: pool.depths()["pending"] == 2)
+    closer = threading.Thread(target=pool.close, args=(60,))
+    closer.start()
+    wait_until(lambda: pool._closed)
+    refused = post(client, SHORT)
+    assert refused.status_code == 503 and refused.json()["kind"] == "shutting-down"
+    for t in threads:
+        t.join(timeout=60)
+    closer.join(timeout=60)
+    assert sorted(r.status_code for r in results) == [200, 200]
+    assert pool.depths()["pending"] == 0
