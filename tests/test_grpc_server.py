@@ -225,6 +225,19 @@ def test_api_key(tmp_path):
         assert ok.info.frame_count == round(SHORT[2] * 25)
         health = health_pb2_grpc.HealthStub(channel)  # public, as /healthz
         assert health.Check(health_pb2.HealthCheckRequest(), timeout=10).status == health_pb2.HealthCheckResponse.SERVING
+    # keys from a file protect gRPC as they protect REST; an over-long transcript is refused before it queues
+    keys_file = tmp_path / "keys"
+    keys_file.write_text("# operators' keys\nfile-key-1\n")
+    with grpc_app(api_keys=[], api_keys_file=keys_file, max_text_chars=20) as (_, channel):
+        stub = pb2_grpc.AnimatorStub(channel)
+        request = pb2.AnimateRequest(audio=SHORT[0].read_bytes(), content=pb2.CONTENT_WEIGHTS)
+        assert rpc_error(lambda: stub.Animate(request, timeout=30)).code() == grpc.StatusCode.UNAUTHENTICATED
+        auth = (("authorization", "Bearer file-key-1"),)
+        assert stub.Animate(request, metadata=auth, timeout=60).info.frame_count == round(SHORT[2] * 25)
+        long = pb2.AnimateRequest(audio=SHORT[0].read_bytes(), text="word " * 10, content=pb2.CONTENT_WEIGHTS)
+        err = rpc_error(lambda: stub.Animate(long, metadata=auth, timeout=30))
+        assert err.code() == grpc.StatusCode.INVALID_ARGUMENT and "over this server's limit of 20" in err.details()
+        assert dict(err.trailing_metadata())["speechmesh-kind"] == "invalid-text"
 
 
 def test_queue_full_and_shutdown():

@@ -15,7 +15,6 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
-import hmac
 import logging
 import math
 import threading
@@ -49,7 +48,7 @@ from ..streaming import (
 from ..streaming import check_format as check_stream_format
 from ..styles import style_vector
 from ..text import validate_transcript
-from .app import REQUEST_ID, resolve_backend
+from .app import REQUEST_ID, check_text_length, key_matches, resolve_backend
 from .metrics import Metrics
 from .pool import PoolClosedError, QueueFullError, WorkerPool
 from .problems import MissingAudioError
@@ -168,10 +167,7 @@ class ApiKeyInterceptor(grpc.aio.ServerInterceptor):
         value = dict(metadata or ()).get("authorization", "")
         value = value.encode() if isinstance(value, str) else bytes(value)
         scheme, _, token = value.partition(b" ")
-        ok = False
-        for key in self.keys:  # every key is compared, so the time taken says nothing about which matched
-            ok |= hmac.compare_digest(token.strip(), key)
-        return ok and scheme.lower() == b"bearer"
+        return key_matches(token.strip(), self.keys) and scheme.lower() == b"bearer"  # REST's constant-time compare
 
     async def intercept_service(self, continuation, details: grpc.HandlerCallDetails):
         handler = await continuation(details)
@@ -340,6 +336,7 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
         backend = resolve_backend(BACKENDS.get(request.backend, str(request.backend)), self.settings.backend, self.pipeline.has_model)
         if not request.audio:
             raise MissingAudioError("no audio: put the audio file's bytes (WAV, FLAC, OGG, MP3) in AnimateRequest.audio.")
+        check_text_length(request.text, self.settings.max_text_chars)
         words = [{"word": w.word, "start": w.start, "end": w.end} for w in request.words] or None
         job = AnimateRequest(audio=bytes(request.audio), text=request.text or None, words=words,
                              style=style_spec(request.style), backend=backend, transcribe=request.transcribe,  # type: ignore[arg-type]
@@ -421,6 +418,7 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
         if not (0 <= lookahead <= MAX_LOOKAHEAD) or math.isnan(lookahead):
             raise StreamConfigError(f"lookahead_seconds {config.lookahead_seconds} is out of range; send 0 (the "
                                     f"server's default, {s.stream_lookahead_seconds:g} s) up to {MAX_LOOKAHEAD:g}.")  # fmt: skip
+        check_text_length(config.text, s.max_text_chars)
         text = validate_transcript(config.text) if config.text.strip() else None
         spec = style_spec(config.style)
         if backend == "model":
@@ -640,7 +638,7 @@ async def start_grpc_server(pool: WorkerPool, settings: ServerSettings, metrics:
     The returned server's ``port`` is the bound one (useful with grpc_port 0). ``await server.stop(grace)`` first
     reports NOT_SERVING, then lets calls in flight finish for ``grace`` seconds.
     """
-    keys = [k.get_secret_value().encode() for k in settings.api_keys]
+    keys = settings.all_api_keys()  # the environment's and the keys file's, as REST
     options = [
         ("grpc.max_concurrent_streams", settings.grpc_max_streams_per_connection),
         ("grpc.max_receive_message_length", settings.max_upload_bytes + (1 << 20)),  # the audio plus the fields
