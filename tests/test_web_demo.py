@@ -241,3 +241,10 @@ def test_problem_detail_is_shown(demo):
     assert all("status of 415" in line for line in after), after  # the browser's own note of the failed request
     assert not r["errorHidden"]
     assert "Unreadable audio (415)" in r["errorShown"] and "not readable audio" in r["errorShown"]
+
+
+def test_two_styles_mixed_are_sent_as_json_weights(demo):
+    mix = demo["report"]["mix"]
+    first, second = mix["styles"]
+    assert json.loads(mix["style"]) == {first: 0.7, second: 0.3}
+    assert mix["status"] == "ready"

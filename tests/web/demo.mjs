@@ -108,6 +108,28 @@ try {
   }
   mark('avatar');
 
+  // Mix two styles: the style field goes out as JSON weights.
+  const [a, b] = report.styles;
+  await page.selectOption('#style-a', a);
+  await page.selectOption('#style-b', b);
+  await page.$eval('#mix', (el) => {
+    el.value = '0.3';
+    el.dispatchEvent(new Event('input', { bubbles: true }));
+  });
+  await page.evaluate(() => { // note the style field of the next form the page sends (its Blob body is opaque)
+    const send = window.fetch;
+    window.fetch = (url, init) => {
+      if (init?.body instanceof FormData) window.sentStyle = init.body.get('style');
+      return send(url, init);
+    };
+  });
+  const before = await page.evaluate(() => window.speechmesh.state.requests);
+  await press('#animate');
+  report.mix = { styles: [a, b], style: await page.evaluate(() => window.sentStyle ?? null) };
+  await page.waitForFunction((n) => window.speechmesh.state.requests > n || window.speechmesh.state.status === 'error', before);
+  report.mix.status = await page.evaluate(() => window.speechmesh.state.status);
+  mark('mixed');
+
   // Record from the (fake) microphone: what Animate would send must be a WAV.
   await press('#record');
   await page.waitForFunction(() => document.querySelector('#record').textContent.includes('Stop'));
