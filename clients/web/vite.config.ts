@@ -10,6 +10,8 @@ export default defineConfig({
     chunkSizeWarningLimit: 1024, // three.js alone is ~600 kB minified; one chunk is fine for a demo
   },
   server: {
-    proxy: { '/v1': process.env.SPEECHMESH_URL ?? 'http://127.0.0.1:8000' },
+    proxy: Object.fromEntries(
+      ['/v1', '/readyz', '/docs', '/openapi.json'].map((path) => [path, process.env.SPEECHMESH_URL ?? 'http://127.0.0.1:8000']),
+    ),
   },
 });
