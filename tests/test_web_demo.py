@@ -45,7 +45,8 @@ def _stale() -> bool:
     built = WEB_OUT / "index.html"
     if not built.exists():
         return True
-    sources = [WEB_SRC / "index.html", WEB_SRC / "package-lock.json", *(WEB_SRC / "src").iterdir()]
+    config = [WEB_SRC / n for n in ("index.html", "package-lock.json", "vite.config.ts")]
+    sources = config + list((WEB_SRC / "src").iterdir())
     return max(p.stat().st_mtime for p in sources) > built.stat().st_mtime
 
 
