@@ -25,10 +25,7 @@ REST_FAMILY = {"rest-curl", "python-rest", "typescript"}
 GRPC_FAMILY = {"grpc", "python-grpc", "grpcurl"}
 PYTHON = {"python-rest", "python-grpc"}  # the Python client fills in both the HTTP status and the gRPC code
 # where a transport is known to differ: strict, so the test says so once it is fixed
-KNOWN = {
-    ("unknown_backend", "python-grpc"): "speechmesh_client's gRPC client checks enum names before sending, and its "
-    "message lists 'unspecified' (the `[1:]` meant to drop it sits inside a comment in grpc_client._enum) and has no kind",
-}  # fmt: skip
+KNOWN: dict[tuple[str, str], str] = {}  # (case, transport) -> why that pair is expected to fail, until fixed
 TOL = 1e-6
 
 

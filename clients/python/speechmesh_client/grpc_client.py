@@ -58,9 +58,13 @@ def _enum(pb2: ModuleType, enum: str, prefix: str, value: str | None) -> int:
     try:
         return getattr(pb2, enum).Value(f"{prefix}_{value.upper()}")
     except ValueError:
-        names = [n.removeprefix(prefix + "_").lower() for n in getattr(pb2, enum).keys()]  # noqa: SIM118 (an EnumTypeWrapper, not a dict)[1:]
-        raise make_error(f"unknown {enum.lower()} {value!r}; choose one of: {', '.join(names)}.",
-                         code="INVALID_ARGUMENT", transport="grpc") from None  # fmt: skip
+        # the server's own words for the same mistake over REST, so callers see one error whatever the transport
+        names = [n.removeprefix(prefix + "_").lower() for n in getattr(pb2, enum).keys()][1:]  # noqa: SIM118 (an EnumTypeWrapper, not a dict)
+        if enum == "Backend":
+            detail, kind = f"unknown backend {value!r}; choose one of: {', '.join(names)}.", "unknown-backend"
+        else:
+            detail, kind = f"unknown content {value!r}; choose one of {', '.join(names)}.", "unsupported-content"
+        raise make_error(detail, code="INVALID_ARGUMENT", kind=kind, transport="grpc") from None
 
 
 def _style(pb2: ModuleType, style: StyleInput) -> Any:
