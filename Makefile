@@ -47,7 +47,13 @@ $(TS_STAMP): clients/typescript/package-lock.json
 	npm ci --prefix clients/typescript --no-audit --no-fund
 	@touch $@
 
-deps: apt $(STAMP) $(JS_STAMP) $(TS_STAMP)
+# grpcurl (built from the Go module proxy) and buf (npm) for the contract tests; cold, the grpcurl build takes minutes
+CONTRACT_STAMP := .cache/contract-tools.stamp
+$(CONTRACT_STAMP): tests/contract/tools/install.sh tests/contract/tools/package-lock.json
+	bash tests/contract/tools/install.sh
+	@mkdir -p .cache && touch $@
+
+deps: apt $(STAMP) $(JS_STAMP) $(TS_STAMP) $(CONTRACT_STAMP)
 
 # Re-resolve the lock from pyproject's lower bounds (run by a developer, never by CI).
 lock:
