@@ -10,7 +10,7 @@ APT_PACKAGES := espeak-ng festival festvox-kallpc16k festvox-kdlpc16k festvox-us
 APT_LEAN := docker-compose
 APT_STAMP := .cache/apt.stamp
 
-.PHONY: test run lint deps apt clean lock
+.PHONY: test run lint deps apt clean lock web
 RUFF_PATHS := service tests benchmarks clients deploy
 
 $(APT_STAMP): Makefile
@@ -53,7 +53,19 @@ $(CONTRACT_STAMP): tests/contract/tools/install.sh tests/contract/tools/package-
 	bash tests/contract/tools/install.sh
 	@mkdir -p .cache && touch $@
 
-deps: apt $(STAMP) $(JS_STAMP) $(TS_STAMP) $(CONTRACT_STAMP)
+# The web demo (clients/web, Vite + three.js), built into the package so the app serves it at /.
+WEB_STAMP := clients/web/node_modules/.installed
+$(WEB_STAMP): clients/web/package-lock.json
+	npm ci --prefix clients/web --no-audit --no-fund
+	@touch $@
+
+WEB_BUILT := service/speechmesh/server/web/index.html
+$(WEB_BUILT): $(WEB_STAMP) clients/web/index.html clients/web/vite.config.ts $(wildcard clients/web/src/*)
+	npm run build --prefix clients/web
+
+web: $(WEB_BUILT)
+
+deps: apt $(STAMP) $(JS_STAMP) $(TS_STAMP) $(CONTRACT_STAMP) $(WEB_STAMP)
 
 # Re-resolve the lock from pyproject's lower bounds (run by a developer, never by CI).
 lock:
@@ -63,12 +75,12 @@ lint: deps
 	$(VENV)/bin/ruff check $(RUFF_PATHS)
 	$(VENV)/bin/ruff format --check $(RUFF_PATHS)
 
-test: deps
+test: deps web
 	$(VENV)/bin/ruff check $(RUFF_PATHS)
 	$(VENV)/bin/python -m pytest -q
 
-run: deps
+run: deps web
 	$(VENV)/bin/speechmesh serve
 
 clean:
-	rm -rf $(VENV) .cache .pytest_cache
+	rm -rf $(VENV) .cache .pytest_cache service/speechmesh/server/web service/speechmesh/_gen */node_modules clients/*/node_modules tests/*/node_modules tests/contract/tools/node_modules
