@@ -683,3 +683,23 @@ def test_avatar_errors_say_what_to_fix(grid, ict):
 
     with pytest.raises(TemplateError, match="no mesh with morph targets"):
         encode(weights_animation(grid), "glb", avatar_glb=write_glb(doc, binary))
+
+
+def test_default_head_glb_carries_its_own_colours(node, tmp_path):
+    """Eyes, teeth and the dark inner mouth in COLOR_0, so any glTF viewer shows them; plain rigs get none."""
+    from speechmesh.face.default import default_template
+
+    head = default_template()
+    anim = weights_animation(head, n_frames=5, duration=0.2)
+    data = encode(anim, "glb", "weights").data
+    check_glbs(node, tmp_path, {"head": data})
+    doc, binary = read_glb(data)
+    prim = doc["meshes"][0]["primitives"][0]
+    colours = read_accessor(doc, binary, prim["attributes"]["COLOR_0"])
+    assert colours.shape == (head.n_vertices, 3)
+    assert doc["materials"][0]["pbrMetallicRoughness"]["baseColorFactor"] == [1.0, 1.0, 1.0, 1.0]
+    inner = colours[head.regions["mouth_inner"]].mean(0)
+    skin = np.median(colours, axis=0)
+    assert inner.sum() < 0.5 * skin.sum()  # the inside of the mouth is dark, not skin
+    plain, _ = read_glb(encode(weights_animation(procedural_template()), "glb", "weights").data)
+    assert "COLOR_0" not in plain["meshes"][0]["primitives"][0]["attributes"]

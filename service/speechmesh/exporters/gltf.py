@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from ..animation import Animation
+from ..face.render import PALETTE, vertex_colors
 from ..face.template import Template
 from .base import (
     MEDIA_TYPES,
@@ -157,6 +158,8 @@ def _mesh_primitive(builder: BufferBuilder, tpl: Template, morphs: MorphSet) -> 
         "POSITION": builder.accessor(verts, ARRAY_BUFFER, minmax=True),
         "NORMAL": builder.accessor(vertex_normals(verts, tpl.faces), ARRAY_BUFFER),
     }
+    if painted(tpl):  # eyes, teeth, lips and the dark inner mouth in their own colours, for any glTF viewer
+        attributes["COLOR_0"] = builder.accessor(vertex_colors(tpl).astype(np.float32), ARRAY_BUFFER)
     if tpl.uvs is not None:
         uv = np.asarray(tpl.uvs, dtype=np.float32).copy()
         uv[:, 1] = 1.0 - uv[:, 1]
@@ -165,6 +168,11 @@ def _mesh_primitive(builder: BufferBuilder, tpl: Template, morphs: MorphSet) -> 
     indices = builder.accessor(np.asarray(tpl.faces, dtype=idx_dtype).reshape(-1), ELEMENT_ARRAY_BUFFER, minmax=False)
     targets = [{"POSITION": morph_accessor(builder, target)} for target in morphs.targets]
     return {"attributes": attributes, "indices": indices, "material": 0, "mode": 4, "targets": targets}
+
+
+def painted(tpl: Template) -> bool:
+    """Whether the template names regions that have colours of their own (the default head does)."""
+    return any(len(tpl.regions.get(name, ())) for name in PALETTE) or "teeth_upper" in tpl.regions
 
 
 def morph_accessor(builder: BufferBuilder, target: np.ndarray) -> int:
@@ -198,7 +206,9 @@ def build_document(
     values = builder.accessor(key_weights.reshape(-1))
     mesh = {"name": tpl.name or "face", "primitives": [primitive], "weights": [0.0] * len(morphs.names)}
     mesh["extras"] = {"targetNames": morphs.names}
-    pbr = {"baseColorFactor": SKIN, "metallicFactor": 0.0, "roughnessFactor": 0.6}
+    # COLOR_0 multiplies the base colour, so a painted head carries its skin tone in the vertex colours instead
+    base = [1.0, 1.0, 1.0, 1.0] if "COLOR_0" in primitive["attributes"] else SKIN
+    pbr = {"baseColorFactor": base, "metallicFactor": 0.0, "roughnessFactor": 0.6}
     material = {"name": "skin", "pbrMetallicRoughness": pbr}
     sampler = {"input": times, "output": values, "interpolation": "LINEAR"}
     channel = {"sampler": 0, "target": {"node": 0, "path": "weights"}}
