@@ -36,6 +36,11 @@ class ServerSettings(BaseSettings):
     model_dir: Path | None = Field(None, description="model directory; default: the bundled model")
     backend: Literal["model", "procedural"] = Field("model", description="backend of requests that name none")
     engine: Literal["onnx", "torch"] = "onnx"
+    onnx_providers: Annotated[list[str], NoDecode] = Field(
+        default_factory=lambda: ["CPUExecutionProvider"],
+        description="ONNX Runtime execution providers, preferred first; on a GPU with onnxruntime-gpu: "
+        "CUDAExecutionProvider,CPUExecutionProvider",
+    )
     max_audio_seconds: float = Field(DEFAULT_MAX_SECONDS, gt=0)
     max_upload_bytes: int = Field(32 * 1024 * 1024, gt=0, description="audio file size limit (413 above it)")
     max_text_chars: int = Field(MAX_TRANSCRIPT_CHARS, ge=1, le=MAX_TRANSCRIPT_CHARS,
@@ -84,7 +89,7 @@ class ServerSettings(BaseSettings):
     )
     log_level: str = Field("INFO", description="the root logger's level")
 
-    @field_validator("cors_origins", "api_keys", mode="before")
+    @field_validator("cors_origins", "api_keys", "onnx_providers", mode="before")
     @classmethod
     def _split_list(cls, value: object) -> object:
         if isinstance(value, str):
@@ -126,6 +131,7 @@ class ServerSettings(BaseSettings):
             model_dir=self.model_dir,
             engine=self.engine,
             threads=self.threads_per_worker,
+            onnx_providers=tuple(self.onnx_providers),
             max_audio_seconds=self.max_audio_seconds,
             default_backend=self.backend,
         )
