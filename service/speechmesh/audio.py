@@ -296,8 +296,8 @@ def mel_features(audio: Audio, fps: float = 25.0, n_mels: int = N_MELS) -> np.nd
     if len(x) < N_FFT:  # only for hand-built Audio under 64 ms; trailing zeros lie outside every frame's interval
         x = np.pad(x, (0, N_FFT - len(x)))
     spec = np.abs(librosa.stft(x, n_fft=N_FFT, hop_length=FINE_HOP, win_length=FINE_WIN, window="hann", center=True))
-    fine = (_mel_basis(int(n_mels)) @ (spec.astype(np.float64) ** 2)).T  # (n_fine, n_mels)
-    pooled = _pool_fine_frames(fine, duration, fps)
+    fine = (mel_basis(int(n_mels)) @ (spec.astype(np.float64) ** 2)).T  # (n_fine, n_mels)
+    pooled = pool_fine_frames(fine, duration, fps)
     return librosa.power_to_db(pooled, ref=1.0, amin=DB_AMIN, top_db=None).astype(np.float32)
 
 
@@ -337,22 +337,24 @@ def _model_rate_samples(audio: Audio) -> np.ndarray:
 
 
 @lru_cache(maxsize=8)
-def _mel_basis(n_mels: int) -> np.ndarray:
+def mel_basis(n_mels: int) -> np.ndarray:
+    """The mel filterbank (n_mels × N_FFT/2+1) that mel_features uses."""
     basis = librosa.filters.mel(sr=SAMPLE_RATE, n_fft=N_FFT, n_mels=n_mels, fmin=0.0, fmax=SAMPLE_RATE / 2)
     return basis.astype(np.float64)
 
 
-def _pool_fine_frames(fine: np.ndarray, duration: float, fps: float) -> np.ndarray:
-    """Time-weighted mean of fine-hop power over each animation frame's interval [i/fps, (i+1)/fps).
+def pool_fine_frames(fine: np.ndarray, duration: float, fps: float, first: int = 0,
+                     stop: int | None = None) -> np.ndarray:  # fmt: skip
+    """Time-weighted mean of fine-hop power over each animation frame's interval [i/fps, (i+1)/fps), for frames
+    [first, stop) (default: all of the clip's; streaming pools the frames that have just become final).
 
     Fine frame j stands for [(j - 0.5) h, (j + 0.5) h). Weights are exact overlaps, computed per frame
     from its index, so there is no accumulated drift; intervals are clipped to the audio's extent.
     """
     hop_s = FINE_HOP / SAMPLE_RATE
     n_fine = fine.shape[0]
-    n_frames = frame_count(duration, fps)
     end = min(duration, (n_fine - 0.5) * hop_s)
-    idx = np.arange(n_frames)
+    idx = np.arange(first, frame_count(duration, fps) if stop is None else stop)
     lo = np.minimum(idx / fps, end)
     hi = np.minimum((idx + 1) / fps, end)
     first = np.clip(np.floor(lo / hop_s + 0.5).astype(np.int64), 0, n_fine - 1)

@@ -37,8 +37,9 @@ from .audio import (
     SAMPLE_RATE,
     TARGET_RMS,
     Audio,
-    _mel_basis,
     frame_count,
+    mel_basis,
+    pool_fine_frames,
 )
 from .errors import AudioTooLongError, AudioTooShortError, InvalidAudioError, SpeechmeshError
 from .words import Phone, Word, parse_words
@@ -155,7 +156,7 @@ class StreamingMel:
 
         self.samples = _Growing((), np.float32)
         self.fine = _Growing((n_mels,), np.float64)  # mel power at gain 1
-        self._basis = _mel_basis(n_mels)
+        self._basis = mel_basis(n_mels)
         self._window = librosa.util.pad_center(librosa.filters.get_window("hann", FINE_WIN, fftbins=True), size=N_FFT)
         self._blocks = _Growing((), np.float64)
         self.ended = False
@@ -209,28 +210,6 @@ class StreamingMel:
         gain = self.gain() if gain is None else gain
         pooled = pool_fine_frames(self.fine.view, self.duration, fps, a, b)
         return (10.0 * np.log10(np.maximum(DB_AMIN, pooled * (gain * gain)))).astype(np.float32)
-
-
-def pool_fine_frames(fine: np.ndarray, duration: float, fps: float, a: int, b: int) -> np.ndarray:
-    """``audio._pool_fine_frames`` for frames [a, b) only: the time-weighted mean of the fine frames' power over
-    [i / fps, (i + 1) / fps), clipped to the audio."""
-    n_fine = fine.shape[0]
-    end = min(duration, (n_fine - 0.5) * HOP_S)
-    idx = np.arange(a, b)
-    lo = np.minimum(idx / fps, end)
-    hi = np.minimum((idx + 1) / fps, end)
-    first = np.clip(np.floor(lo / HOP_S + 0.5).astype(np.int64), 0, n_fine - 1)
-    span = int(math.ceil(1.0 / (fps * HOP_S))) + 2
-    cells = first[:, None] + np.arange(span)[None, :]
-    cell_lo = (cells - 0.5) * HOP_S
-    weights = np.clip(np.minimum(hi[:, None], cell_lo + HOP_S) - np.maximum(lo[:, None], cell_lo), 0.0, None)
-    weights[cells >= n_fine] = 0.0
-    total = weights.sum(axis=1)
-    empty = total <= 0
-    weights[empty, 0] = 1.0
-    total[empty] = 1.0
-    cells = np.minimum(cells, n_fine - 1)
-    return np.einsum("ij,ijk->ik", weights / total[:, None], fine[cells])
 
 
 # --- words -----------------------------------------------------------------------------------------------------
