@@ -8,17 +8,13 @@ from __future__ import annotations
 
 import atexit
 import importlib.util
-import socket
 import subprocess
 import sys
 import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import httpx2 as httpx
-
-from test_server_support import shared_model_dir
+from test_server_support import free_port, shared_model_dir, start_serve, stop_serve
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -34,12 +30,6 @@ def grpc_server_available() -> bool:
         return importlib.util.find_spec("speechmesh.server.grpc_server") is not None
     except ImportError:
         return False
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @dataclass
@@ -64,33 +54,10 @@ def live_server() -> LiveServer:
     port = free_port()
     grpc_port = free_port() if grpc_server_available() else 0
     log_path = Path(tempfile.mkdtemp(prefix="speechmesh-client-test-")) / "server.log"
-    log = log_path.open("w")
-    cmd = [sys.executable, "-m", "speechmesh.cli", "serve", "--port", str(port), "--grpc-port", str(grpc_port),
-           "--model-dir", str(shared_model_dir()), "--workers", "1", "--prepare-mode", "thread",
-           "--max-batch-wait", "0"]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
-    atexit.register(_stop, proc)
-    url = f"http://127.0.0.1:{port}"
-    end = time.monotonic() + 180
-    while True:
-        if proc.poll() is not None or time.monotonic() > end:
-            proc.kill()
-            raise RuntimeError(f"the server did not become ready:\n{log_path.read_text()[-4000:]}")
-        try:
-            if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
-                break
-        except httpx.TransportError:
-            pass
-        time.sleep(0.2)
+    proc, url = start_serve(["--port", str(port), "--grpc-port", str(grpc_port), "--model-dir", str(shared_model_dir()),
+                             "--workers", "1", "--prepare-mode", "thread", "--max-batch-wait", "0"], log_path, cwd=REPO)  # fmt: skip
+    atexit.register(stop_serve, proc)
     _SERVER = LiveServer(url, f"127.0.0.1:{grpc_port}" if grpc_port else None, proc, log_path)
     return _SERVER
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()

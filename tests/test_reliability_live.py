@@ -6,26 +6,18 @@ from __future__ import annotations
 import json
 import os
 import socket
-import subprocess
-import sys
 import time
 import uuid
 
 import httpx2 as httpx
 import pytest
 
-from test_server_support import shared_model_dir, speech_clips
+from test_server_support import free_port, shared_model_dir, speech_clips, start_serve, stop_serve
 
 CLIPS = speech_clips()
 KEY = "k3y-" + uuid.uuid4().hex  # the second key of the file; a log that holds it leaks it
 BODY_TIMEOUT, HEAD_TIMEOUT, IDLE_TIMEOUT, REQUEST_TIMEOUT, MAX_TEXT = 1.0, 1.5, 1.0, 6.0, 120
 ALLOWED = "https://app.example"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -41,29 +33,13 @@ def server(tmp_path_factory):
     for name in ("SPEECHMESH_API_KEYS", "SPEECHMESH_LOG_FORMAT"):
         env.pop(name, None)  # serve's own default: JSON logs
     log_path = root / "server.log"
-    log = log_path.open("w+")
-    cmd = [sys.executable, "-m", "speechmesh.cli", "serve", "--port", str(port), "--model-dir", str(shared_model_dir()),
-           "--workers", "1", "--prepare-mode", "thread"]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
-    base = f"http://127.0.0.1:{port}"
-    end = time.monotonic() + 120
-    while True:
-        if proc.poll() is not None or time.monotonic() > end:
-            proc.kill()
-            pytest.fail(f"the server did not become ready:\n{log_path.read_text()[-4000:]}")
-        try:
-            if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
-                break
-        except httpx.TransportError:
-            pass
-        time.sleep(0.2)
-    yield port, base, log_path
-    proc.terminate()
     try:
-        proc.wait(timeout=30)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-    log.close()
+        proc, base = start_serve(["--port", str(port), "--model-dir", str(shared_model_dir()), "--workers", "1",
+                                  "--prepare-mode", "thread"], log_path, env=env, timeout=120)  # fmt: skip
+    except RuntimeError as exc:
+        pytest.fail(str(exc))
+    yield port, base, log_path
+    stop_serve(proc, 30)
 
 
 def auth(key: str = KEY) -> dict[str, str]:

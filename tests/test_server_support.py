@@ -66,3 +66,54 @@ def server_settings(**overrides):
     base = {"model_dir": shared_model_dir(), "prepare_mode": "thread", "workers": 2, "warmup": False,
             "api_keys": [], "cors_origins": []}  # fmt: skip
     return ServerSettings(**{**base, **overrides})
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_serve(args: list[str], log_path: Path, *, env: dict[str, str] | None = None, timeout: float = 180.0,
+                cwd: Path | None = None):  # fmt: skip
+    """``speechmesh serve ARGS`` (give --port) in a subprocess, its output in ``log_path``, once /readyz answers 200.
+
+    Returns (process, base URL); raises RuntimeError with the log's tail when it exits or is not ready in time.
+    """
+    import subprocess
+    import sys
+    import time
+
+    import httpx2 as httpx
+
+    port = args[args.index("--port") + 1]
+    log = log_path.open("w+")
+    proc = subprocess.Popen([sys.executable, "-m", "speechmesh.cli", "serve", *args], stdout=log,
+                            stderr=subprocess.STDOUT, env=env, cwd=cwd)  # fmt: skip
+    base = f"http://127.0.0.1:{port}"
+    end = time.monotonic() + timeout
+    while True:
+        if proc.poll() is not None or time.monotonic() > end:
+            proc.kill()
+            raise RuntimeError(f"the server did not become ready:\n{log_path.read_text(errors='replace')[-4000:]}")
+        try:
+            if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
+                return proc, base
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+
+
+def stop_serve(proc, grace: float = 10.0) -> None:
+    """Terminate (graceful shutdown), then kill if it does not exit within ``grace`` seconds."""
+    import subprocess
+
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(grace)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()

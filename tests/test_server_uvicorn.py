@@ -5,8 +5,6 @@ from __future__ import annotations
 import json
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 import uuid
@@ -14,39 +12,23 @@ import uuid
 import httpx2 as httpx
 import pytest
 
-from test_server_support import shared_model_dir, speech_clips
+from test_server_support import free_port, shared_model_dir, speech_clips, start_serve
 
 CLIPS = speech_clips()
 LONGEST = CLIPS[-1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     """One preprocessing process (the default kind), so a second request waits in the queue behind the first."""
     port = free_port()
-    log = (tmp_path_factory.mktemp("serve") / "server.log").open("w+")
-    cmd = [sys.executable, "-m", "speechmesh.cli", "serve", "--port", str(port), "--model-dir",
-           str(shared_model_dir()), "--workers", "1", "--prepare-mode", "process", "--max-batch-wait", "0"]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
-    base = f"http://127.0.0.1:{port}"
-    end = time.monotonic() + 180
-    while True:
-        if proc.poll() is not None or time.monotonic() > end:
-            proc.kill()
-            log.seek(0)
-            pytest.fail(f"the server did not become ready:\n{log.read()[-4000:]}")
-        try:
-            if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
-                break
-        except httpx.TransportError:
-            pass
-        time.sleep(0.2)
+    log_path = tmp_path_factory.mktemp("serve") / "server.log"
+    try:
+        proc, base = start_serve(["--port", str(port), "--model-dir", str(shared_model_dir()), "--workers", "1",
+                                  "--prepare-mode", "process", "--max-batch-wait", "0"], log_path)  # fmt: skip
+    except RuntimeError as exc:
+        pytest.fail(str(exc))
+    log = log_path.open()
     yield proc, base, log
     if proc.poll() is None:
         proc.kill()

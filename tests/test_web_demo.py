@@ -12,10 +12,7 @@ import base64
 import json
 import os
 import shutil
-import socket
 import subprocess
-import sys
-import time
 from pathlib import Path
 
 import httpx2 as httpx
@@ -24,7 +21,7 @@ import pytest
 
 from speechmesh.exporters.base import clip_keys
 from speechmesh.exporters.glb import read_glb, write_glb
-from test_server_support import speech_clips
+from test_server_support import free_port, speech_clips, start_serve
 
 ROOT = Path(__file__).resolve().parents[1]
 WEB_SRC = ROOT / "clients" / "web"
@@ -57,32 +54,13 @@ def build_demo() -> None:
         subprocess.run(["npm", "run", "build"], cwd=WEB_SRC, check=True, capture_output=True)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def start_server(log_path: Path) -> tuple[subprocess.Popen, str]:
-    port = free_port()
-    log = log_path.open("w+")
-    cmd = [sys.executable, "-m", "speechmesh.cli", "serve", "--port", str(port), "--grpc-port", "0", "--workers", "1",
-           "--prepare-mode", "thread", "--log-format", "text"]  # fmt: skip
     env = {**os.environ, "SPEECHMESH_WARMUP": "0"}  # the first request warms up instead: a faster start
-    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
-    base = f"http://127.0.0.1:{port}"
-    end = time.monotonic() + 180
-    while True:
-        if proc.poll() is not None or time.monotonic() > end:
-            proc.kill()
-            log.seek(0)
-            pytest.fail(f"the server did not become ready:\n{log.read()[-4000:]}")
-        try:
-            if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
-                return proc, base
-        except httpx.TransportError:
-            pass
-        time.sleep(0.3)
+    try:
+        return start_serve(["--port", str(free_port()), "--grpc-port", "0", "--workers", "1", "--prepare-mode",
+                            "thread", "--log-format", "text"], log_path, env=env)  # fmt: skip
+    except RuntimeError as exc:
+        pytest.fail(str(exc))
 
 
 def avatar_glb(base: str, audio: bytes) -> bytes:
