@@ -181,6 +181,33 @@ def test_words_from_config_and_from_events(stub):
     assert [w.word for w in status.words] == [w["word"] for w in words]
 
 
+def test_streamed_lips_close_at_the_bilabials_of_known_words():
+    """As offline, the lips shut over P, B and M: here from the dictionary phones of the words the stream was told.
+
+    The bundled model, whose jaw opens on speech (the test model's random output is mostly clipped to 0)."""
+    from speechmesh.face.arkit import ARKIT_BLENDSHAPES
+    from speechmesh.streaming import dictionary_phones
+
+    path, _, _ = GOFORWARD
+    words = [{"word": "go", "start": 0.45, "end": 0.8}, {"word": "forward", "start": 0.8, "end": 1.5},
+             {"word": "ten", "start": 1.6, "end": 1.9}, {"word": "meters", "start": 1.9, "end": 2.6}]  # fmt: skip
+    audio, rate = pcm(path)
+    jaw, close = ARKIT_BLENDSHAPES.index("jawOpen"), ARKIT_BLENDSHAPES.index("mouthClose")
+    m = next(p for p in dictionary_phones([Word(**w) for w in words]) if p.phone == "M")
+    centre = int((m.start + m.end) / 2 * 25.0)  # the frame whose interval holds the phone's centre
+    with grpc_app(model_dir=None, max_batch_wait=0.0) as (_, channel):
+        stub = pb2_grpc.AnimatorStub(channel)
+        _, frames, _ = collect(stub.StreamAnimate(requests(audio, rate, words=[pb2.Word(**w) for w in words]),
+                                                  timeout=60))  # fmt: skip
+        got = check_frames(frames, len(frames), 25.0)
+        _, frames, _ = collect(stub.StreamAnimate(requests(audio, rate), timeout=60))  # no words: no phones
+        plain = check_frames(frames, len(frames), 25.0)
+    assert got[centre, jaw] > 0.01
+    assert got[centre, close] == pytest.approx(got[centre, jaw], abs=1e-6)  # shut over the jaw
+    assert np.all(got[:, close] <= got[:, jaw] + 1e-6)
+    assert plain[centre, close] < plain[centre, jaw] - 1e-3  # the network alone leaves them apart
+
+
 def test_transcript_only_is_aligned_at_the_end(stub):
     path, text, _ = SHORT
     audio, rate = pcm(path)

@@ -385,6 +385,7 @@ class StreamState:
             win.mel = self.mel.frames(start, stop, fps)
             win.text = self.words.frames(start, stop, self.total_frames)
             win.text_present = bool(self.words.words)
+            win.phones = self._window_phones(start / fps, stop / fps)  # for the lip-closure constraint
         else:
             win.audio, win.words, win.phones = self._procedural_inputs(start, stop)
         self.windows += 1
@@ -397,9 +398,12 @@ class StreamState:
         audio = Audio(np.ascontiguousarray(self.mel.samples.view[a:b]))
         t0, t1 = start / fps, b / SAMPLE_RATE
         words = [Word(w.word, max(0.0, w.start - t0), w.end - t0) for w in self.words.words if w.end > t0 and w.start < t1 + 1]
-        phones = [Phone(p.phone, max(0.0, p.start - t0), p.end - t0, p.word_index) for p in self.words.phones()
-                  if p.end > t0 and p.start < t1 + 1]  # fmt: skip
-        return audio, words, phones
+        return audio, words, self._window_phones(t0, t1)
+
+    def _window_phones(self, t0: float, t1: float) -> list[Phone]:
+        """The known words' phones near [t0, t1), in the window's time (0 at t0)."""
+        return [Phone(p.phone, max(0.0, p.start - t0), p.end - t0, p.word_index) for p in self.words.phones()
+                if p.end > t0 and p.start < t1 + 1]  # fmt: skip
 
     def accept(self, win: Window, output: np.ndarray) -> np.ndarray:
         """The final frames of a window's output (its rows for [emit_from, emit_to)); marks them sent."""

@@ -47,6 +47,7 @@ from ..streaming import (
 )
 from ..streaming import check_format as check_stream_format
 from ..styles import style_vector
+from ..teacher.constraints import close_lips_at_bilabials
 from ..text import validate_transcript
 from .app import REQUEST_ID, check_text_length, key_matches, resolve_backend
 from .metrics import Metrics
@@ -564,7 +565,14 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
                                     text_present=window.text_present)  # type: ignore[arg-type]  # fmt: skip
             output = await asyncio.wrap_future(self._batcher().submit(features, st.style))
             card = self.pipeline.predictor.card
-            return np.clip(output, 0.0, 1.0) if card.output_space == "weights" else output
+            if card.output_space != "weights":
+                return output
+            weights = np.clip(output, 0.0, 1.0)
+            if self.pipeline.settings.close_bilabials and window.phones:  # as offline, from the words' phones
+                fps = st.state.p.fps
+                weights, _ = close_lips_at_bilabials(weights, list(card.basis_names), window.phones,
+                                                     (window.stop - window.start) / fps, fps)  # fmt: skip
+            return weights
         from ..teacher.rig import teacher_weights
 
         return await asyncio.to_thread(teacher_weights, window.audio, window.words, window.phones, st.state.p.fps,
