@@ -91,7 +91,8 @@ def test_a_request_past_its_deadline_releases_its_place_and_its_worker(served):
     path, text, _ = LONGEST
     skipped = pool.stats.skipped["model"]
     with pytest.raises(RequestTimeoutError, match="deadline"):
-        pool.run(AnimateRequest(audio=path.read_bytes(), text=text), timeout=0.3)
+        # 50 ms: far less than preparing 7 s of speech takes (its alignment alone is ~0.25 s on a fast core)
+        pool.run(AnimateRequest(audio=path.read_bytes(), text=text), timeout=0.05)
     assert pool.depths()["pending"] == 0  # its place in the queue is free at once
     wait_until(lambda: pool.depths() == {"prepare_queue": 0, "preparing": 0, "batch_queue": 0, "pending": 0})
     wait_until(lambda: pool.stats.skipped["model"] == skipped + 1)  # its prepared features never reached the model
