@@ -40,8 +40,12 @@ MIN_FRAMES_PER_PHONE = 3  # each phone HMM has three emitting states and no skip
 # unrelated text -40 and lower.
 MIN_FIT_PER_FRAME = -32.0
 _LOOP_MARGIN = 5.0
-# Beams wider than pocketsphinx's defaults, for a second try: the default beams find the same path on clean
-# speech about 20 % faster, but drop the only path on some noisy audio or slightly loose transcripts.
+# The first try: pocketsphinx's default beams and the best 2 Gaussians of each mixture (default 4). On real
+# speech they find the same paths as the settings below for about 35 % less CPU (boundaries within 10 ms at the
+# 95th percentile: a quarter of an animation frame); alignment is most of a request's cost.
+_FAST = {"topn": 2}
+# The second try, when the first lost the path (some noisy audio, slightly loose transcripts): wide beams and
+# every Gaussian pocketsphinx scores by default.
 _WIDE_BEAMS = {"beam": 1e-80, "wbeam": 1e-60, "pbeam": 1e-80}
 # Prior probability that a word with a guessed pronunciation is not in the audio (see _Decoders.spoken_subset).
 _SKIP_PROB = 0.5
@@ -325,7 +329,7 @@ class _Decoders:
         self.logmath = self.loop.get_logmath()
 
     def _new_aligner(self) -> None:
-        self.aligner = self._ps.Decoder(lm=None, bestpath=False, loglevel="FATAL")
+        self.aligner = self._ps.Decoder(lm=None, bestpath=False, loglevel="FATAL", **_FAST)
         self._wide = None  # the wide-beam aligner, made on first need
         self.added: dict[str, list[str]] = {}
 
