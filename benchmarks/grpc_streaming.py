@@ -18,7 +18,6 @@ import asyncio
 import csv
 import os
 import platform
-import socket
 import subprocess
 import sys
 import time
@@ -31,17 +30,14 @@ import soundfile as sf
 ROOT = Path(__file__).resolve().parents[1]
 SPEECH = ROOT.parent / "shared" / "speech"
 sys.path.insert(0, str(ROOT / "service"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from rest_common import free_port  # noqa: E402
+
 from speechmesh.server.proto import load  # noqa: E402
 
 pb2, pb2_grpc = load()
 CHUNK_S = 0.02
 KEEP_UP_P99 = 0.25
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def clip_audio(seconds: float, offset: int) -> np.ndarray:

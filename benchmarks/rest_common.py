@@ -1,4 +1,5 @@
-"""What the REST benchmarks share: the model they serve, the real clips, the machine, and docs/benchmarks.md."""
+"""What the service benchmarks share: a served `speechmesh serve`, the model it serves, the real clips, the
+machine, and docs/benchmarks.md."""
 
 from __future__ import annotations
 
@@ -6,7 +7,11 @@ import csv
 import os
 import platform
 import re
+import socket
+import subprocess
+import sys
 import tempfile
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -68,3 +73,35 @@ def write_section(path: Path, title: str, section: str) -> None:
     found = pattern.search(text)
     text = pattern.sub(lambda _: section + "\n", text) if found else text.rstrip("\n") + "\n\n" + section
     path.write_text(text.rstrip("\n") + "\n")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_serve(args: list[str], log_path: Path, *, env: dict[str, str] | None = None,
+                timeout: float = 300.0) -> tuple[subprocess.Popen, str]:  # fmt: skip
+    """``speechmesh serve ARGS`` (give --port) in a subprocess logging to ``log_path``, once /readyz answers 200.
+
+    Returns (process, base URL); exits with the log's path if the server stops or is not ready in time.
+    """
+    import httpx2 as httpx
+
+    port = args[args.index("--port") + 1]
+    with log_path.open("w") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "speechmesh.cli", "serve", *args], stdout=log,
+                                stderr=subprocess.STDOUT, env=env, cwd=ROOT)  # fmt: skip
+    base = f"http://127.0.0.1:{port}"
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and proc.poll() is None:
+        try:
+            if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
+                return proc, base
+        except httpx.TransportError:
+            pass
+        time.sleep(0.3)
+    proc.kill()
+    raise SystemExit(f"the server did not start; see {log_path}")
+

@@ -24,40 +24,18 @@ from collections import defaultdict
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rest_common import clip_near, clips, machine, model_dir, write_section  # noqa: E402
+from rest_common import clip_near, clips, free_port, machine, model_dir, start_serve, write_section  # noqa: E402
 
 TITLE = "REST service: throughput and latency"
 STAGES = ("queue", "decode", "mel", "alignment", "text_model", "batch_wait", "model", "encode")
 
 
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def start_server(model: Path, batch: int, workers: int, log: Path) -> tuple[subprocess.Popen, str]:
-    import httpx2 as httpx
-
-    port = free_port()
-    cmd = [sys.executable, "-m", "speechmesh.cli", "serve", "--port", str(port), "--model-dir", str(model),
-           "--workers", str(workers), "--max-batch-size", str(batch), "--queue-length", "256"]  # fmt: skip
+    args = ["--port", str(free_port()), "--model-dir", str(model), "--workers", str(workers), "--max-batch-size",
+            str(batch), "--queue-length", "256"]  # fmt: skip
     if batch == 1:
-        cmd += ["--max-batch-wait", "0"]
-    proc = subprocess.Popen(cmd, stdout=log.open("w"), stderr=subprocess.STDOUT)
-    base = f"http://127.0.0.1:{port}"
-    end = time.monotonic() + 300
-    while time.monotonic() < end and proc.poll() is None:
-        try:
-            if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
-                return proc, base
-        except httpx.TransportError:
-            pass
-        time.sleep(0.3)
-    proc.kill()
-    raise SystemExit(f"the server did not start; see {log}")
+        args += ["--max-batch-wait", "0"]
+    return start_serve(args, log)
 
 
 def percentile(values: list[float], q: float) -> float:

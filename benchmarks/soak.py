@@ -16,7 +16,6 @@ import collections
 import json
 import os
 import random
-import socket
 import subprocess
 import sys
 import time
@@ -25,13 +24,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rest_common import clips, model_dir  # noqa: E402
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from rest_common import clips, free_port, model_dir, start_serve  # noqa: E402
 
 
 def tree_rss_bytes(pid: int) -> int:
@@ -67,26 +60,9 @@ def grpc_available() -> bool:
 
 def start_server(port: int, grpc_port: int, model: Path, workers: int, log_path: Path) -> subprocess.Popen:
     env = {**os.environ, "SPEECHMESH_LOG_FORMAT": "json"}
-    cmd = [sys.executable, "-m", "speechmesh.cli", "serve", "--port", str(port), "--grpc-port", str(grpc_port),
-           "--model-dir", str(model), "--workers", str(workers), "--prepare-mode", "process"]  # fmt: skip
-    return subprocess.Popen(cmd, stdout=log_path.open("w"), stderr=subprocess.STDOUT, env=env)
-
-
-async def wait_ready(base: str, proc: subprocess.Popen, seconds: float = 300) -> None:
-    import httpx2 as httpx
-
-    end = time.monotonic() + seconds
-    async with httpx.AsyncClient() as client:
-        while time.monotonic() < end:
-            if proc.poll() is not None:
-                raise SystemExit("the server exited before it was ready")
-            try:
-                if (await client.get(f"{base}/readyz", timeout=2)).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            await asyncio.sleep(0.3)
-    raise SystemExit("the server did not become ready")
+    args = ["--port", str(port), "--grpc-port", str(grpc_port), "--model-dir", str(model), "--workers", str(workers),
+            "--prepare-mode", "process"]  # fmt: skip
+    return start_serve(args, log_path, env=env)[0]
 
 
 class Soak:
@@ -189,7 +165,6 @@ async def main_async(args: argparse.Namespace) -> dict:
     proc = start_server(port, grpc_port, model, args.workers, log_path)
     base = f"http://127.0.0.1:{port}"
     try:
-        await wait_ready(base, proc)
         soak = Soak(base, f"127.0.0.1:{grpc_port}" if grpc_port else None, args.minutes * 60, args.concurrency,
                     args.seed)  # fmt: skip
         samples: list[tuple[float, int]] = []

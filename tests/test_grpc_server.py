@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import io
 import json
-import socket
 import threading
 import time
 from contextlib import contextmanager
@@ -20,7 +19,7 @@ from starlette.testclient import TestClient
 
 from speechmesh.server import proto
 from speechmesh.server.app import create_app
-from test_server_support import STYLES, server_settings, speech_clips
+from test_server_support import STYLES, free_port, server_settings, speech_clips
 
 pb2, pb2_grpc = proto.load()
 CLIPS = speech_clips()
@@ -29,12 +28,6 @@ GOFORWARD = next(c for c in CLIPS if c[0].name == "cmusphinx_goforward.wav")
 LONGEST = CLIPS[-1]  # 7.1 s
 MAX_AUDIO_SECONDS = 6.5
 KEY = "test-key-1234"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @contextmanager
