@@ -99,6 +99,22 @@ def test_a_request_past_its_deadline_releases_its_place_and_its_worker(served):
     assert pool.stats.dropped["timeout"] >= 1
 
 
+def test_an_avatar_is_encoded_on_a_worker_process(served):
+    """The default head's glb sent back as an avatar: encoded on the process (which has the template already)."""
+    from speechmesh.exporters.glb import read_glb
+
+    client, _ = served
+    path, text, _ = SHORT
+    audio = (path.name, path.read_bytes(), "audio/wav")
+    head = client.post("/v1/animate", files={"audio": audio}, data={"text": text, "format": "glb", "content": "weights"})
+    assert head.status_code == 200, head.text
+    r = client.post("/v1/animate", files={"audio": audio, "avatar": ("head.glb", head.content, "model/gltf-binary")},
+                    data={"text": text, "format": "glb"})  # fmt: skip
+    assert r.status_code == 200, r.text
+    assert [a["name"] for a in read_glb(r.content)[0]["animations"]] == ["speech", "speechmesh"]
+    assert r.headers["x-avatar-unmatched"] == "[]"
+
+
 def test_shutdown_finishes_in_flight_requests_and_refuses_new_ones(served):
     """Runs last: it closes the pool (as the app's lifespan does on SIGTERM)."""
     client, pool = served

@@ -200,10 +200,10 @@ def _prepare_in_process(request: AnimateRequest) -> tuple[Prepared, np.ndarray |
     return prepare_one(_WORKER_PIPELINE, request)
 
 
-def _encode_in_process(payload: dict[str, Any], fmt: str, content: str) -> Encoded:
+def _encode_in_process(payload: dict[str, Any], fmt: str, content: str, avatar_glb: bytes | None = None) -> Encoded:
     """Encode on a worker; the (large, identical) default template is the worker's own, not shipped."""
     assert _WORKER_PIPELINE is not None
-    return encode(Animation(template=_WORKER_PIPELINE.template, **payload), fmt, content)
+    return encode(Animation(template=_WORKER_PIPELINE.template, **payload), fmt, content, avatar_glb=avatar_glb)
 
 
 def _light(fmt: str, content: str) -> bool:
@@ -455,15 +455,13 @@ class WorkerPool:
         assert self._executor is not None, "start the pool first"
         t0 = time.perf_counter()
         try:
-            if avatar_glb is not None:
-                fut = self._executor.submit(partial(encode, avatar_glb=avatar_glb), animation, format, content)
-            elif _light(format, content):  # a few kB of weights: not worth waiting behind a preprocessing job
+            if avatar_glb is None and _light(format, content):  # a few kB of weights: not worth a queue
                 fut = self._light_encoder.submit(encode, animation, format, content)
             elif isinstance(self._executor, ProcessPoolExecutor) and animation.template is self.pipeline.template:
                 payload = {f.name: getattr(animation, f.name) for f in fields(Animation) if f.name != "template"}
-                fut = self._executor.submit(_encode_in_process, payload, format, content)
+                fut = self._executor.submit(_encode_in_process, payload, format, content, avatar_glb)
             else:
-                fut = self._executor.submit(encode, animation, format, content)
+                fut = self._executor.submit(partial(encode, avatar_glb=avatar_glb), animation, format, content)
         except BrokenProcessPool:  # a worker died: new ones for this and the next requests
             broken = self._executor
             if self._replace_executor(broken) is broken or self._closed:
