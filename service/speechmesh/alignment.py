@@ -41,8 +41,9 @@ MIN_FRAMES_PER_PHONE = 3  # each phone HMM has three emitting states and no skip
 MIN_FIT_PER_FRAME = -32.0
 _LOOP_MARGIN = 5.0
 # The first try: pocketsphinx's default beams and the best 2 Gaussians of each mixture (default 4). On real
-# speech they find the same paths as the settings below for about 35 % less CPU (boundaries within 10 ms at the
-# 95th percentile: a quarter of an animation frame); alignment is most of a request's cost.
+# speech they take about 20 % less CPU than the fallback below, with phone boundaries within 10 ms at the 95th
+# percentile (a quarter of an animation frame) and no clip lost (benchmarks/alignment_settings.py); alignment is
+# most of a request's cost.
 _FAST = {"topn": 2}
 # The second try, when the first lost the path (some noisy audio, slightly loose transcripts): wide beams and
 # every Gaussian pocketsphinx scores by default.
