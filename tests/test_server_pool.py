@@ -90,6 +90,25 @@ def test_sixteen_simultaneous_http_requests_batch_and_equal_their_sequential_run
             assert np.abs(weights - sequential).max() <= 1e-5
 
 
+def test_preprocessing_processes_and_the_server_hold_torch_and_blas_to_one_thread_each():
+    """Idle OpenBLAS threads busy-wait after every call: unheld, one request at a time kept 1.6 cores busy."""
+    import torch
+    from threadpoolctl import threadpool_info
+
+    def blas_threads(info: list[dict]) -> set[int]:
+        return {lib["num_threads"] for lib in info if lib["user_api"] == "blas"}
+
+    pool = WorkerPool(PipelineSettings(model_dir=shared_model_dir()),
+                      PoolSettings(workers=1, prepare_mode="process", warmup=False))  # fmt: skip
+    pool.start()
+    try:
+        assert blas_threads(pool._executor.submit(threadpool_info).result()) == {1}
+        assert pool._executor.submit(torch.get_num_threads).result() == 1
+        assert blas_threads(threadpool_info()) == {1}
+    finally:
+        pool.close()
+
+
 # --- backpressure, deadlines, drops -------------------------------------------------------------------------------
 
 

@@ -96,7 +96,7 @@ class PoolSettings:
     queue_length: int = 64  # requests held at once (waiting or in any stage)
     request_timeout: float = 60.0  # seconds, when a submit names no deadline
     warmup: bool = True
-    torch_threads: int = 1  # per preprocessing process: more only oversubscribes the cores the workers share
+    torch_threads: int = 1  # torch and BLAS threads per preprocessing process: more oversubscribes the shared cores
 
 
 class PoolObserver:
@@ -170,11 +170,23 @@ def pick_batch(lengths: Sequence[int], max_size: int, max_padding: float) -> lis
 _WORKER_PIPELINE: Pipeline | None = None  # in a worker process
 
 
+def limit_compute_threads(n: int) -> None:
+    """Hold torch's and BLAS's thread pools in this process to ``n`` threads.
+
+    The server's parallelism is its workers. Left at one thread per core, OpenBLAS's idle threads busy-wait after
+    every call (the mel filterbank, the text model's matrices) and take the core another request needs: with one
+    request at a time, preprocessing kept 1.6 cores busy instead of 1 (docs/benchmarks.md, REST notes).
+    """
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    torch.set_num_threads(n)
+    threadpool_limits(limits=n, user_api="blas")
+
+
 def _init_process(settings: PipelineSettings, warmup: bool, torch_threads: int) -> None:
     global _WORKER_PIPELINE
-    import torch
-
-    torch.set_num_threads(torch_threads)
+    limit_compute_threads(torch_threads)
     # A worker only reads the model card; the torch engine skips building an ONNX Runtime session it never runs.
     _WORKER_PIPELINE = Pipeline(replace(settings, engine="torch"))
     _WORKER_PIPELINE.has_model  # noqa: B018 - load now, not on the first request
@@ -283,6 +295,7 @@ class WorkerPool:
                 self._reset_after_close()
             self._started = True
         s = self.settings
+        limit_compute_threads(s.torch_threads)  # preprocessing threads, encodes and the torch engine run here too
         if self.pipeline.has_model:
             # the first model worker is the shared pipeline; each further one gets its own session
             self._model_pipelines = [self.pipeline] + [Pipeline(self.pipeline.settings)

@@ -2,7 +2,7 @@
 
 The bundled text model, librosa's first mel (its caches and compiled kernels), pocketsphinx's decoders and the
 default head are loaded here, before any worker exists, so each forked worker starts warm in a fraction of a second
-and shares those pages copy-on-write instead of loading its own copy. Torch is held to one thread first: a process
+and shares those pages copy-on-write instead of loading its own copy. Torch and BLAS are held to one thread first: a process
 that forks must not have started a thread pool. Nothing here may raise (it would stop the forkserver); a failure
 only means the workers warm themselves up instead.
 """
@@ -14,9 +14,10 @@ import logging
 
 def _warm() -> None:
     import numpy as np
-    import torch
 
-    torch.set_num_threads(1)
+    from .pool import limit_compute_threads
+
+    limit_compute_threads(1)
     from ..alignment import align
     from ..audio import Audio, mel_features
     from ..face.default import default_template
