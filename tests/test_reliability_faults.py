@@ -28,6 +28,20 @@ def served():
         yield client, app.state.pool
 
 
+@pytest.fixture(scope="module")
+def long_clip(tmp_path_factory):
+    """About 28 s of real speech (the longest clip four times) and its transcript: well over a second of
+    preprocessing, so a kill 0.2 s after it starts lands inside it."""
+    import numpy as np
+    import soundfile as sf
+
+    path, text, duration = LONGEST
+    samples, rate = sf.read(path)
+    out = tmp_path_factory.mktemp("long") / "long.wav"
+    sf.write(out, np.tile(samples, 4), rate)
+    return out, " ".join([text] * 4), 4 * duration
+
+
 def post(client, clip, **data):
     path, text, _ = clip
     return client.post("/v1/animate", files={"audio": (path.name, path.read_bytes(), "audio/wav")},
@@ -41,17 +55,41 @@ def wait_until(predicate, seconds: float = 60) -> None:
         time.sleep(0.01)
 
 
-def test_a_worker_killed_mid_request_fails_it_fast_with_503_and_is_replaced(served):
+def kill_while_preparing(pool, crashes: int) -> int:
+    """SIGKILL the one preprocessing process inside an alignment, once the pool has seen ``crashes`` crashes."""
+    wait_until(lambda: pool.stats.crashes == crashes and pool.depths()["preparing"] == 1 and pool.worker_pids())
+    time.sleep(0.2)  # inside the alignment
+    [pid] = pool.worker_pids()
+    os.kill(pid, signal.SIGKILL)
+    return pid
+
+
+def test_a_request_held_by_a_worker_killed_mid_request_runs_again_on_a_new_one(served, long_clip):
     client, pool = served
     assert post(client, SHORT).status_code == 200  # the process is up and warm
-    [pid] = pool.worker_pids()
     crashes = pool.stats.crashes
     result: list = []
-    t = threading.Thread(target=lambda: result.append(post(client, LONGEST)))
+    t = threading.Thread(target=lambda: result.append(post(client, long_clip)))
     t.start()
-    wait_until(lambda: pool.depths()["preparing"] == 1)
-    time.sleep(0.2)  # inside the alignment
-    os.kill(pid, signal.SIGKILL)
+    pid = kill_while_preparing(pool, crashes)
+    t.join(timeout=60)
+    r = result[0]
+    assert r.status_code == 200, r.text
+    assert r.json()["frame_count"] == round(long_clip[2] * 25) and len(r.json()["words"]) > 40
+    assert pool.stats.crashes == crashes + 1
+    assert pool.worker_pids() and pid not in pool.worker_pids()
+    assert pool.depths() == {"prepare_queue": 0, "preparing": 0, "batch_queue": 0, "pending": 0}
+
+
+def test_a_request_held_through_two_worker_deaths_fails_fast_with_503_and_the_pool_serves_on(served, long_clip):
+    client, pool = served
+    assert post(client, SHORT).status_code == 200
+    crashes = pool.stats.crashes
+    result: list = []
+    t = threading.Thread(target=lambda: result.append(post(client, long_clip)))
+    t.start()
+    kill_while_preparing(pool, crashes)
+    kill_while_preparing(pool, crashes + 1)  # the same request, run again on the new process
     killed = time.monotonic()
     t.join(timeout=60)
     r = result[0]
@@ -59,10 +97,9 @@ def test_a_worker_killed_mid_request_fails_it_fast_with_503_and_is_replaced(serv
     assert r.json()["kind"] == "worker-crashed" and "send the request again" in r.json()["detail"]
     assert int(r.headers["retry-after"]) >= 1
     assert time.monotonic() - killed < 30  # failed when the process died, not at the 60 s deadline
-    assert pool.stats.crashes == crashes + 1
+    assert pool.stats.crashes == crashes + 2
     ok = post(client, SHORT)
     assert ok.status_code == 200 and ok.json()["frame_count"] == round(SHORT[2] * 25)
-    assert pool.worker_pids() and pid not in pool.worker_pids()
     assert pool.depths() == {"prepare_queue": 0, "preparing": 0, "batch_queue": 0, "pending": 0}
 
 

@@ -65,6 +65,17 @@ def test_a_batch_of_different_lengths_equals_each_request_alone(reference):
         pool.close()
 
 
+def test_a_lone_request_does_not_wait_for_a_batch_nothing_could_join():
+    pool = thread_pool(max_batch_wait=5.0)
+    try:
+        path, text, _ = SHORT[0]
+        animation = pool.run(AnimateRequest(audio=path.read_bytes(), text=text), timeout=60)
+        assert animation.metadata["timings"]["batch_wait"] < 0.5  # not the 5 s a batch may wait for company
+        assert pool.stats.batch_sizes == {1: 1}
+    finally:
+        pool.close()
+
+
 def test_sixteen_simultaneous_http_requests_batch_and_equal_their_sequential_runs(reference):
     """The default configuration: preprocessing in worker processes, the model batched in this one."""
     settings = server_settings(prepare_mode="process", max_batch_size=8, max_batch_wait=0.25)

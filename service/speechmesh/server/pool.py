@@ -144,6 +144,7 @@ class _Job(Future):
         self.dispatched = 0.0
         self.batched = 0.0
         self.prepared: Prepared | None = None
+        self.crashes_survived = 0  # preprocessing processes that died while holding this request
 
 
 def pick_batch(lengths: Sequence[int], max_size: int, max_padding: float) -> list[int]:
@@ -611,8 +612,8 @@ class WorkerPool:
     def _replace_executor(self, broken: Executor) -> Executor:
         """New preprocessing processes in place of a pool one of whose processes died (once per broken pool).
 
-        ProcessPoolExecutor fails every future it holds when any of its processes dies, so those requests fail
-        fast with WorkerCrashedError (503) rather than wait for their deadline; the replacement serves the next.
+        ProcessPoolExecutor fails every future it holds when any of its processes dies; ``_on_prepared`` runs those
+        requests once more on the replacement (encodes fail fast with WorkerCrashedError, 503).
         """
         with self._executor_lock:
             if broken is not self._executor or self._closed:
@@ -636,8 +637,17 @@ class WorkerPool:
             self._fail(job, exc)
             return
         except BrokenProcessPool as exc:
-            self._fail(job, WorkerCrashedError(f"a preprocessing worker died ({exc}); send the request again."))
             self._replace_executor(executor)
+            # ProcessPoolExecutor fails every request its processes hold when one of them dies, and most of those
+            # only stood beside the one that killed it: each gets one more run, first in line. A request that was
+            # there for a second death (the one that kills the process, most likely) fails.
+            if job.crashes_survived == 0 and self._live(job, "prepare"):
+                job.crashes_survived += 1
+                self._waiting.appendleft(job)
+                return
+            self._fail(job, WorkerCrashedError(f"a preprocessing worker died twice while holding this request "
+                                               f"({exc}); send the request again, and if it fails again, report "
+                                               f"it with its X-Request-ID."))  # fmt: skip
             return
         except BaseException as exc:  # a bug: the front end answers 500 with the request id
             log.exception("preprocessing failed")
@@ -676,7 +686,10 @@ class WorkerPool:
                     self._batch_queue.popleft()
                 if self._batch_queue:
                     left = self._batch_queue[0].batched + s.max_batch_wait - time.monotonic()
-                    if len(self._batch_queue) >= s.max_batch_size or left <= 0 or self._stopping:
+                    # Only requests being prepared now could join; one admitted later needs its whole preprocessing
+                    # (tens of milliseconds at least), so with none being prepared, waiting only adds latency.
+                    none_coming = self._preparing == 0 and not self._waiting
+                    if len(self._batch_queue) >= s.max_batch_size or left <= 0 or self._stopping or none_coming:
                         waiting = [job for job in self._batch_queue if self._live(job, "model")]
                         if not waiting:
                             self._batch_queue.clear()
