@@ -129,8 +129,18 @@ def test_animate_file_format_equals_rest(served, stub):
     assert r.info.word_source == pb2.WORD_SOURCE_ALIGNED and len(r.info.words) >= 2
 
 
+def test_without_a_transcript_speech_is_recognised_unless_transcribe_is_false(stub):
+    """As over REST: ``transcribe`` left unset means true (a proto3 ``optional``, so unset and false differ)."""
+    recognised = animate(stub, GOFORWARD, content=pb2.CONTENT_WEIGHTS)
+    assert recognised.info.word_source == pb2.WORD_SOURCE_TRANSCRIBED
+    assert "forward" in [w.word for w in recognised.info.words]
+    audio_only = animate(stub, GOFORWARD, content=pb2.CONTENT_WEIGHTS, transcribe=False)
+    assert audio_only.info.word_source == pb2.WORD_SOURCE_NONE and not audio_only.info.words
+    assert audio_only.info.notes == ["no transcript or words given: audio-only"]
+
+
 def test_animate_offsets_and_procedural(stub):
-    r = animate(stub, SHORT, backend=pb2.BACKEND_PROCEDURAL, content=pb2.CONTENT_ALL)
+    r = animate(stub, SHORT, backend=pb2.BACKEND_PROCEDURAL, content=pb2.CONTENT_ALL, transcribe=False)
     offsets, weights = array(r.offsets), array(r.weights)
     assert offsets.shape == (r.info.frame_count, r.info.vertex_count, 3) and weights.shape[1] == 52
     assert r.info.model_id == "procedural" and r.info.backend == "procedural"
@@ -163,7 +173,7 @@ def test_deadline_is_honoured(stub):
     err = rpc_error(lambda: stub.Animate(pb2.AnimateRequest(audio=CLIPS[-2][0].read_bytes(), text=CLIPS[-2][1]),
                                          timeout=0.05))  # fmt: skip
     assert err.code() == grpc.StatusCode.DEADLINE_EXCEEDED
-    assert animate(stub).info.frame_count > 0  # and the server goes on
+    assert animate(stub, transcribe=False).info.frame_count > 0  # and the server goes on
 
 
 def test_malformed_message_is_invalid_argument(served, stub):
@@ -176,7 +186,7 @@ def test_malformed_message_is_invalid_argument(served, stub):
                                      response_deserializer=None)  # fmt: skip
     err = rpc_error(lambda: list(streamed(iter([b"\x12\xff\xff"]), timeout=30)))
     assert err.code() == grpc.StatusCode.INVALID_ARGUMENT
-    assert animate(stub).info.frame_count > 0
+    assert animate(stub, transcribe=False).info.frame_count > 0
 
 
 # --- health, reflection, metrics ----------------------------------------------------------------------------------
@@ -207,7 +217,7 @@ def test_health_and_reflection(served):
 def test_api_key(tmp_path):
     with grpc_app(api_keys=[KEY]) as (_, channel):
         stub = pb2_grpc.AnimatorStub(channel)
-        request = pb2.AnimateRequest(audio=SHORT[0].read_bytes(), content=pb2.CONTENT_WEIGHTS)
+        request = pb2.AnimateRequest(audio=SHORT[0].read_bytes(), content=pb2.CONTENT_WEIGHTS, transcribe=False)
         for metadata in (None, (("authorization", "Bearer wrong-key"),), (("authorization", KEY),)):
             err = rpc_error(lambda m=metadata: stub.Animate(request, metadata=m, timeout=30))
             assert err.code() == grpc.StatusCode.UNAUTHENTICATED
@@ -223,7 +233,7 @@ def test_api_key(tmp_path):
     keys_file.write_text("# operators' keys\nfile-key-1\n")
     with grpc_app(api_keys=[], api_keys_file=keys_file, max_text_chars=20) as (_, channel):
         stub = pb2_grpc.AnimatorStub(channel)
-        request = pb2.AnimateRequest(audio=SHORT[0].read_bytes(), content=pb2.CONTENT_WEIGHTS)
+        request = pb2.AnimateRequest(audio=SHORT[0].read_bytes(), content=pb2.CONTENT_WEIGHTS, transcribe=False)
         assert rpc_error(lambda: stub.Animate(request, timeout=30)).code() == grpc.StatusCode.UNAUTHENTICATED
         auth = (("authorization", "Bearer file-key-1"),)
         assert stub.Animate(request, metadata=auth, timeout=60).info.frame_count == round(SHORT[2] * 25)
@@ -255,7 +265,7 @@ def test_queue_full_and_shutdown():
             deadline = time.monotonic() + 30
             while pool.depths()["pending"] < 1 and time.monotonic() < deadline:  # until the first is admitted
                 time.sleep(0.005)
-            err = rpc_error(lambda: stub.Animate(pb2.AnimateRequest(audio=SHORT[0].read_bytes()), timeout=60))
+            err = rpc_error(lambda: stub.Animate(pb2.AnimateRequest(audio=SHORT[0].read_bytes(), transcribe=False), timeout=60))
             assert err is not None and err.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
             assert "the server is busy" in err.details() and "retry in" in err.details()
             assert first.result().info.frame_count > 0
@@ -287,7 +297,7 @@ def test_closed_pool_is_unavailable():
             async with grpc.aio.insecure_channel(f"127.0.0.1:{server.port}") as channel:
                 stub = pb2_grpc.AnimatorStub(channel)
                 with pytest.raises(grpc.aio.AioRpcError) as info:
-                    await stub.Animate(pb2.AnimateRequest(audio=SHORT[0].read_bytes()), timeout=30)
+                    await stub.Animate(pb2.AnimateRequest(audio=SHORT[0].read_bytes(), transcribe=False), timeout=30)
                 return info.value
         finally:
             await server.stop(1)

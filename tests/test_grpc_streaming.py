@@ -66,7 +66,9 @@ def collect(responses):
 
 
 def offline(stub, clip, **fields):
-    r = stub.Animate(pb2.AnimateRequest(audio=clip[0].read_bytes(), content=pb2.CONTENT_WEIGHTS, **fields), timeout=60)
+    """Animate the whole clip at once; without words, from the audio alone (a stream never transcribes)."""
+    request = pb2.AnimateRequest(audio=clip[0].read_bytes(), content=pb2.CONTENT_WEIGHTS, transcribe=False, **fields)
+    r = stub.Animate(request, timeout=60)
     return array(r.weights), r
 
 

@@ -1,6 +1,7 @@
 """The protos stay compatible with the last released version: ``buf breaking`` (npm @bufbuild/buf) against the latest
-``v*`` git tag, or, before the first tag, against the commit that added the proto. And the check can fail: a copy
-of the proto with a field removed is reported.
+``v*`` git tag, or, before the first tag, against the commit named in proto/BREAKING_BASELINE (moved only for a
+deliberate pre-release change, whose reason it records), or without that file the commit that added the proto. And
+the check can fail: a copy of the proto with a field removed is reported.
 
 Run by hand: ``tests/contract/tools/node_modules/.bin/buf breaking proto --against '.git#ref=<tag>,subdir=proto'``.
 """
@@ -18,6 +19,7 @@ from contract_cases import REPO
 
 PROTO_DIR = REPO / "proto"
 PROTO = "speechmesh/v1/animator.proto"
+BASELINE = PROTO_DIR / "BREAKING_BASELINE"
 
 
 def git(*args: str) -> str:
@@ -27,12 +29,16 @@ def git(*args: str) -> str:
 
 
 def last_version_ref() -> str:
-    """The newest tag v* (by version order), else the commit that first added the proto."""
+    """The newest tag v* (by version order), else the baseline commit, else the commit that first added the proto."""
     if shutil.which("git") is None or not (REPO / ".git").exists():
         pytest.skip("not a git checkout: there is no released version to compare the protos with")
     tags = git("tag", "--list", "v*", "--sort=-v:refname").split()
     if tags:
         return tags[0]
+    if BASELINE.is_file():
+        [commit] = [line.strip() for line in BASELINE.read_text().splitlines() if line.strip()[:1] not in ("", "#")]
+        git("cat-file", "-e", f"{commit}:proto/{PROTO}")  # the baseline holds the proto (fails if it does not)
+        return commit
     added = git("log", "--diff-filter=A", "--format=%H", "--", f"proto/{PROTO}").split()
     if not added:
         pytest.skip(f"proto/{PROTO} is in no commit yet: nothing to compare with")

@@ -84,12 +84,14 @@ def animate_request(audio: AudioInput, *, text: str | None = None, words: Any = 
                     transcribe: bool | None = None, blinks: bool | None = None, seed: int | None = None) -> Any:  # fmt: skip
     """An ``AnimateRequest``; ``format`` None asks for the raw arrays (no file)."""
     pb2, _ = stubs()
-    return pb2.AnimateRequest(
+    request = pb2.AnimateRequest(
         audio=read_audio(audio)[0], text=text or "", words=_words(pb2, words), style=_style(pb2, style),
         content=_enum(pb2, "Content", "CONTENT", content), format=(format or "").lower().lstrip("."),
-        backend=_enum(pb2, "Backend", "BACKEND", backend), transcribe=bool(transcribe), blinks=bool(blinks),
-        seed=int(seed or 0),
+        backend=_enum(pb2, "Backend", "BACKEND", backend), blinks=bool(blinks), seed=int(seed or 0),
     )  # fmt: skip
+    if transcribe is not None:  # unset: the server's default (true), as over REST
+        request.transcribe = transcribe
+    return request
 
 
 def stream_config(*, sample_rate: int, encoding: str = PCM16, channels: int = 1, style: StyleInput = None,

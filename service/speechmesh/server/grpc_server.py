@@ -339,8 +339,9 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
             raise MissingAudioError("no audio: put the audio file's bytes (WAV, FLAC, OGG, MP3) in AnimateRequest.audio.")
         check_text_length(request.text, self.settings.max_text_chars)
         words = [{"word": w.word, "start": w.start, "end": w.end} for w in request.words] or None
+        transcribe = request.transcribe if request.HasField("transcribe") else True  # unset: true, as over REST
         job = AnimateRequest(audio=bytes(request.audio), text=request.text or None, words=words,
-                             style=style_spec(request.style), backend=backend, transcribe=request.transcribe,  # type: ignore[arg-type]
+                             style=style_spec(request.style), backend=backend, transcribe=transcribe,  # type: ignore[arg-type]
                              blinks=request.blinks, seed=request.seed)  # fmt: skip
         left = context.time_remaining()
         timeout = self.settings.request_timeout if left is None else min(self.settings.request_timeout, left)
