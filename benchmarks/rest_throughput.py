@@ -8,7 +8,7 @@ without (max batch 1). At each concurrency, that many clients send requests in a
 the real clips of ../shared/speech in turn, each with its transcript, answered as json weights. Reported: requests/s,
 audio seconds/s, latency percentiles, the mean batch size (from /metrics) and the mean time per stage (from each
 response's Server-Timing header). The real-time factor is the median end-to-end latency of the ~5 s clip with its
-transcript at concurrency 1, over its duration. The clients run on the same machine and take some of its CPU.
+transcript at concurrency 1 (one keep-alive connection), over its duration. The clients run on the same machine and take some of its CPU.
 """
 
 from __future__ import annotations
@@ -90,14 +90,22 @@ async def load(base: str, concurrency: int, seconds: float, bodies: list) -> dic
     return {"latencies": latencies, "audio": audio, "wall": wall, "stages": stages, "errors": errors}
 
 
-def one_request(base: str, body) -> float:
-    import httpx2 as httpx
-
+def one_request(client, base: str, body) -> float:
     files, data, _ = body
     t0 = time.perf_counter()
-    r = httpx.post(f"{base}/v1/animate", files=files, data=data, timeout=300)
+    r = client.post(f"{base}/v1/animate", files=files, data=data, timeout=300)
     r.raise_for_status()
     return time.perf_counter() - t0
+
+
+def real_time_factor(base: str, clip: tuple[Path, str, float], repeats: int = 10) -> float:
+    """Median latency of ``clip`` alone over its duration, on one keep-alive connection as an app's HTTP client
+    keeps it (a new httpx client per call adds about 50 ms of its own set-up, which is not the service's)."""
+    import httpx2 as httpx
+
+    with httpx.Client() as client:
+        single = [one_request(client, base, request_body(*clip)) for _ in range(repeats + 1)][1:]
+    return statistics.median(single) / clip[2]
 
 
 def request_body(path: Path, text: str, duration: float):
@@ -125,8 +133,7 @@ def main() -> int:
         proc, base = start_server(model, batch, args.workers, Path(f"/tmp/speechmesh-bench-{label}.log"))
         try:
             asyncio.run(load(base, 2, 3.0, bodies))  # warm every worker and the model
-            single = [one_request(base, request_body(*five)) for _ in range(6)][1:]
-            rtf[label] = statistics.median(single) / five[2]
+            rtf[label] = real_time_factor(base, five)
             for c in levels:
                 s0, n0 = batch_counts(base)
                 result = asyncio.run(load(base, c, seconds, bodies))
@@ -159,7 +166,7 @@ def render(rows, rtf, stage_rows, five, described, before, seconds, workers) -> 
         f"transcripts for json weights, {seconds:g} s per level. Machine: {before} at the start, {machine()} at the "
         "end. Command: `.venv/bin/python benchmarks/rest_throughput.py --write docs/benchmarks.md`.",
         "",
-        f"Real-time factor at concurrency 1 ({five[0].name}, {five[2]:.1f} s, with transcript; median of 5): "
+        f"Real-time factor at concurrency 1 ({five[0].name}, {five[2]:.1f} s, with transcript; median of 10, one keep-alive connection): "
         + ", ".join(f"{k} {v:.3f}" for k, v in rtf.items())
         + " (target ≤ 0.05).",
         "",
