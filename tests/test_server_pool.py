@@ -109,6 +109,7 @@ def test_preprocessing_processes_and_the_server_hold_torch_and_blas_to_one_threa
     def blas_threads(info: list[dict]) -> set[int]:
         return {lib["num_threads"] for lib in info if lib["user_api"] == "blas"}
 
+    torch_before, blas_before = torch.get_num_threads(), blas_threads(threadpool_info())
     pool = WorkerPool(PipelineSettings(model_dir=shared_model_dir()),
                       PoolSettings(workers=1, prepare_mode="process", warmup=False))  # fmt: skip
     pool.start()
@@ -118,6 +119,8 @@ def test_preprocessing_processes_and_the_server_hold_torch_and_blas_to_one_threa
         assert blas_threads(threadpool_info()) == {1}
     finally:
         pool.close()
+    assert torch.get_num_threads() == torch_before  # given back: the process may train or export next
+    assert blas_threads(threadpool_info()) == blas_before
 
 
 # --- backpressure, deadlines, drops -------------------------------------------------------------------------------

@@ -35,7 +35,7 @@ import os
 import queue
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import Executor, Future, InvalidStateError, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, fields, replace
@@ -171,8 +171,8 @@ def pick_batch(lengths: Sequence[int], max_size: int, max_padding: float) -> lis
 _WORKER_PIPELINE: Pipeline | None = None  # in a worker process
 
 
-def limit_compute_threads(n: int) -> None:
-    """Hold torch's and BLAS's thread pools in this process to ``n`` threads.
+def limit_compute_threads(n: int) -> Callable[[], None]:
+    """Hold torch's and BLAS's thread pools in this process to ``n`` threads; returns what undoes it.
 
     The server's parallelism is its workers. Left at one thread per core, OpenBLAS's idle threads busy-wait after
     every call (the mel filterbank, the text model's matrices) and take the core another request needs: with one
@@ -181,8 +181,15 @@ def limit_compute_threads(n: int) -> None:
     import torch
     from threadpoolctl import threadpool_limits
 
+    torch_before = torch.get_num_threads()
     torch.set_num_threads(n)
-    threadpool_limits(limits=n, user_api="blas")
+    blas = threadpool_limits(limits=n, user_api="blas")
+
+    def restore() -> None:
+        blas.restore_original_limits()
+        torch.set_num_threads(torch_before)
+
+    return restore
 
 
 def _init_process(settings: PipelineSettings, warmup: bool, torch_threads: int) -> None:
@@ -269,6 +276,7 @@ class WorkerPool:
         self._encodes: set[Future] = set()
         self._closed = False
         self._started = False
+        self._restore_threads: Callable[[], None] = lambda: None
         self._up = False  # start() finished
         self._service_ema = 1.0  # seconds per request, for Retry-After
         # stage 1: the coordinator thread owns this deque and the count of jobs on workers
@@ -296,7 +304,8 @@ class WorkerPool:
                 self._reset_after_close()
             self._started = True
         s = self.settings
-        limit_compute_threads(s.torch_threads)  # preprocessing threads, encodes and the torch engine run here too
+        # preprocessing threads, encodes and the torch engine run in this process too; close() gives them back
+        self._restore_threads = limit_compute_threads(s.torch_threads)
         if self.pipeline.has_model:
             # the first model worker is the shared pipeline; each further one gets its own session
             self._model_pipelines = [self.pipeline] + [Pipeline(self.pipeline.settings)
@@ -385,6 +394,8 @@ class WorkerPool:
         if self._executor is not None:
             self._executor.shutdown(wait=True, cancel_futures=True)
         self._light_encoder.shutdown(wait=True)
+        self._restore_threads()
+        self._restore_threads = lambda: None
 
     async def aclose(self, timeout: float | None = 30.0) -> None:
         await asyncio.to_thread(self.close, timeout)
