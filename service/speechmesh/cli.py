@@ -234,6 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--engine", choices=["onnx", "torch"])
     p.add_argument("--workers", type=int, help="preprocessing workers (default: the number of cores)")
     p.add_argument("--prepare-mode", choices=["process", "thread"], help="preprocessing workers' kind")
+    p.add_argument("--prepare-threads", type=int, help="torch and BLAS threads per preprocessing worker (default 1)")
     p.add_argument("--inference-workers", type=int, help="model workers, each with its own ONNX Runtime session")
     p.add_argument("--threads-per-worker", type=int, help="ONNX Runtime threads per model worker")
     p.add_argument("--max-batch-size", type=int)

@@ -62,6 +62,9 @@ class ServerSettings(BaseSettings):
         description="processes: pocketsphinx holds the GIL while it aligns, so threads neither scale nor keep "
         "the event loop free; threads start instantly (tests, debugging)",
     )
+    prepare_threads: int = Field(
+        1, ge=1, description="torch and BLAS threads per preprocessing worker; more than cores / workers only spin"
+    )
     inference_workers: int = Field(1, ge=1, description="model workers, each with its own ONNX Runtime session")
     threads_per_worker: int = Field(1, ge=1, description="ONNX Runtime intra-op threads per model worker")
     max_batch_size: int = Field(8, ge=1)
@@ -149,6 +152,7 @@ class ServerSettings(BaseSettings):
             queue_length=self.queue_length,
             request_timeout=self.request_timeout,
             warmup=self.warmup,
+            torch_threads=self.prepare_threads,
         )
 
 

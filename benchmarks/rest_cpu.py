@@ -1,0 +1,139 @@
+"""Where the REST service's CPU goes: CPU seconds per request in each of its processes, at a given concurrency.
+
+    .venv/bin/python benchmarks/rest_cpu.py --write docs/benchmarks.md       # about 3 minutes
+    .venv/bin/python benchmarks/rest_cpu.py --prepare-threads 2              # the per-core thread pools of old
+
+Starts `speechmesh serve` (2 preprocessing processes, the bundled default model) and, for each setting of
+``--prepare-threads`` (torch and BLAS threads per preprocessing process), runs closed-loop clients at concurrency 1
+and 16 for ``--seconds``, reading the utime + stime of the server, of each of its child processes and of this
+client process from /proc before and after. Cores busy = all of that CPU over the wall time: with one request at
+a time it should be about 1, since a request runs one stage after another.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import os
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from rest_common import clips, free_port, machine, model_dir, start_serve, write_section  # noqa: E402
+from rest_throughput import load, request_body  # noqa: E402
+
+TITLE = "REST service: CPU per request"
+TICK = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_seconds(pid: int) -> float:
+    text = Path(f"/proc/{pid}/stat").read_text()
+    fields = text[text.rfind(")") + 2 :].split()
+    return (int(fields[11]) + int(fields[12])) / TICK  # utime, stime
+
+
+def process_tree(root: int) -> set[int]:
+    """``root`` and its descendants (the forkserver and the preprocessing processes)."""
+    parents = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                text = Path(f"/proc/{entry}/stat").read_text()
+            except OSError:
+                continue
+            parents[int(entry)] = int(text[text.rfind(")") + 2 :].split()[1])
+    tree, grew = {root}, True
+    while grew:
+        found = {pid for pid, parent in parents.items() if parent in tree} - tree
+        tree |= found
+        grew = bool(found)
+    return tree
+
+
+def cpu_by_process(root: int) -> dict[int, float]:
+    out = {}
+    for pid in process_tree(root):
+        with contextlib.suppress(OSError):  # ended meanwhile
+            out[pid] = cpu_seconds(pid)
+    return out
+
+
+def measure(base: str, server_pid: int, concurrency: int, seconds: float, bodies: list) -> dict:
+    before, me0 = cpu_by_process(server_pid), sum(os.times()[:2])
+    result = asyncio.run(load(base, concurrency, seconds, bodies))
+    after, me1 = cpu_by_process(server_pid), sum(os.times()[:2])
+    n = len(result["latencies"])
+    used = {pid: after[pid] - before.get(pid, 0.0) for pid in after}
+    workers = sorted((v for pid, v in used.items() if pid != server_pid and v > 0.01 * seconds), reverse=True)
+    return {
+        "requests/s": n / result["wall"],
+        "server ms": 1e3 * used.get(server_pid, 0.0) / n,
+        "workers ms": 1e3 * sum(workers) / n,
+        "per worker ms": [1e3 * w / n for w in workers],
+        "client ms": 1e3 * (me1 - me0) / n,
+        "cores": (sum(used.values()) + me1 - me0) / result["wall"],
+        "errors": result["errors"],
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model-dir")
+    ap.add_argument("--prepare-threads", default="2,1", help="comma-separated settings to compare")
+    ap.add_argument("--seconds", type=float, default=15.0, help="per concurrency level")
+    ap.add_argument("--write", type=Path, help=f"replace the '## {TITLE}' section of this Markdown file")
+    args = ap.parse_args()
+    model, described = model_dir(args.model_dir)
+    bodies = [request_body(*c) for c in clips()]
+    before = machine()
+    rows = []
+    for threads in [int(t) for t in args.prepare_threads.split(",")]:
+        serve_args = ["--port", str(free_port()), "--model-dir", str(model), "--workers", "2", "--queue-length",
+                      "256", "--prepare-threads", str(threads)]  # fmt: skip
+        proc, base = start_serve(serve_args, Path(f"/tmp/speechmesh-bench-cpu-{threads}.log"))
+        try:
+            asyncio.run(load(base, 2, 3.0, bodies))  # warm every worker and the model
+            for concurrency in (1, 16):
+                m = measure(base, proc.pid, concurrency, args.seconds, bodies)
+                rows.append((threads, concurrency, m))
+                print(f"threads {threads} c={concurrency}: {m['requests/s']:.2f} req/s, workers {m['workers ms']:.0f} "
+                      f"ms/request, {m['cores']:.2f} cores busy", flush=True)  # fmt: skip
+        finally:
+            proc.terminate()
+            proc.wait(timeout=60)
+    table = render(rows, described, before, args.seconds)
+    print(table)
+    if args.write:
+        write_section(args.write, TITLE, table)
+    return 0
+
+
+def render(rows, described: str, before: str, seconds: float) -> str:
+    lines = [
+        f"## {TITLE}",
+        "",
+        f"`speechmesh serve` with 2 preprocessing processes serving {described}; closed-loop clients on the same "
+        f"machine send the real clips with their transcripts for json weights, {seconds:g} s per level. CPU from "
+        f"/proc (utime + stime). Machine: {before} at the start, {machine()} at the end. Command: "
+        "`.venv/bin/python benchmarks/rest_cpu.py --write docs/benchmarks.md`.",
+        "",
+        "| torch/BLAS threads per process | concurrency | requests/s | preprocessing CPU ms/request (per process) "
+        "| server ms/request | client ms/request | cores busy | errors |",
+        "| ---: | ---: | ---: | --- | ---: | ---: | ---: | ---: |",
+    ]
+    for threads, concurrency, m in rows:
+        per = " + ".join(f"{w:.0f}" for w in m["per worker ms"])
+        lines.append(f"| {threads} | {concurrency} | {m['requests/s']:.2f} | {m['workers ms']:.0f} ({per}) | "
+                     f"{m['server ms']:.1f} | {m['client ms']:.1f} | {m['cores']:.2f} | {m['errors']} |")  # fmt: skip
+    by = {(t, c): m["requests/s"] for t, c, m in rows}
+    lines.append("")
+    for threads in dict.fromkeys(t for t, _, _ in rows):
+        if (threads, 1) in by and (threads, 16) in by:
+            lines.append(f"{threads} thread(s): concurrency 16 gives {by[(threads, 16)] / by[(threads, 1)]:.2f}× the "
+                         "requests/s of concurrency 1.")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
