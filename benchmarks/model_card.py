@@ -32,7 +32,10 @@ def missed_targets(real: dict | None, system: str = "default") -> list[str]:
     if not real or system not in real["summary"]:
         return []
     lines = []
-    for name, what in ((system, "The served model misses"), (f"{system}/raw", "The raw network (no constraint) misses")):
+    for name, what in (
+        (system, "The served model misses"),
+        (f"{system}/raw", "The raw network (no constraint) misses"),
+    ):
         m = real["summary"].get(name)
         if m:
             lines += [f"- {what} the real-speech target for {key.replace('_', ' ')}: {m[key]:.2f} against ≥ {goal}."
@@ -132,6 +135,7 @@ def main(argv: list[str] | None = None) -> int:
             "| system | bilabial closure | pause closure | opening correlation | upper-face activity | real-time factor |",
             "| --- | ---: | ---: | ---: | ---: | ---: |",
         ]
+
         def mark(m: dict, key: str) -> str:
             return f"{fmt(m[key], 3)} {'✓' if m[key] >= TARGETS[key] else '✗'}"
 

@@ -1,6 +1,6 @@
 """Plot a model directory's training and validation loss per epoch (from model.json's training history).
 
-    .venv/bin/python benchmarks/plot_training.py MODEL_DIR [--ablation docs/results/ablation.json] --out docs/images/training_curve.png
+.venv/bin/python benchmarks/plot_training.py MODEL_DIR [--ablation docs/results/ablation.json] --out docs/images/training_curve.png
 """
 
 from __future__ import annotations

@@ -104,4 +104,3 @@ def start_serve(args: list[str], log_path: Path, *, env: dict[str, str] | None =
         time.sleep(0.3)
     proc.kill()
     raise SystemExit(f"the server did not start; see {log_path}")
-

@@ -122,8 +122,9 @@ class Soak:
                 from speechmesh.server.proto import load
 
                 pb2, pb2_grpc = load()
-                channel = grpc.aio.insecure_channel(self.grpc_target,
-                                                    options=[("grpc.max_receive_message_length", 64 << 20)])
+                channel = grpc.aio.insecure_channel(
+                    self.grpc_target, options=[("grpc.max_receive_message_length", 64 << 20)]
+                )
                 stub = pb2_grpc.AnimatorStub(channel)
             try:
                 await asyncio.gather(*(self.worker(end, client, stub, pb2) for _ in range(self.concurrency)))

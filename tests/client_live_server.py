@@ -59,5 +59,3 @@ def live_server() -> LiveServer:
     atexit.register(stop_serve, proc)
     _SERVER = LiveServer(url, f"127.0.0.1:{grpc_port}" if grpc_port else None, proc, log_path)
     return _SERVER
-
-

@@ -40,7 +40,9 @@ def test_animate_writes_the_format_named_by_the_extension(tmp_path, capsys):
 
 def test_animate_glb_with_word_timestamps_and_blinks(tmp_path, capsys):
     words = tmp_path / "words.json"
-    words.write_text(json.dumps([{"word": "go", "start": 0.45, "end": 0.7}, {"word": "forward", "start": 0.7, "end": 1.2}]))
+    words.write_text(
+        json.dumps([{"word": "go", "start": 0.45, "end": 0.7}, {"word": "forward", "start": 0.7, "end": 1.2}])
+    )
     out = tmp_path / "clip.glb"
     assert main(["animate", str(CLIP), "--words", str(words), "--backend", "procedural", "--blinks",
                  "-o", str(out)]) == 0  # fmt: skip

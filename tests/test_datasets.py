@@ -504,7 +504,11 @@ def test_several_datasets_train_together_only_when_their_outputs_agree(tmp_path)
         write_manifest(folder / "manifest.jsonl", rows, {"output_space": space, "fps": 25})
         return f"manifest:{folder}"
 
-    a, b, c = make(tmp_path / "a", 52, "weights"), make(tmp_path / "b", 52, "weights"), make(tmp_path / "c", 9, "offsets")
+    a, b, c = (
+        make(tmp_path / "a", 52, "weights"),
+        make(tmp_path / "b", 52, "weights"),
+        make(tmp_path / "c", 9, "offsets"),
+    )
     joined = load_datasets([a, b])
     assert [e.id for e in joined.examples] == ["a", "1:a"]
     assert joined.output_dim == 52

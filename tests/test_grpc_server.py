@@ -227,7 +227,9 @@ def test_api_key(tmp_path):
         ok = stub.Animate(request, metadata=(("authorization", f"Bearer {KEY}"),), timeout=60)
         assert ok.info.frame_count == round(SHORT[2] * 25)
         health = health_pb2_grpc.HealthStub(channel)  # public, as /healthz
-        assert health.Check(health_pb2.HealthCheckRequest(), timeout=10).status == health_pb2.HealthCheckResponse.SERVING
+        assert (
+            health.Check(health_pb2.HealthCheckRequest(), timeout=10).status == health_pb2.HealthCheckResponse.SERVING
+        )
     # keys from a file protect gRPC as they protect REST; an over-long transcript is refused before it queues
     keys_file = tmp_path / "keys"
     keys_file.write_text("# operators' keys\nfile-key-1\n")
@@ -265,7 +267,9 @@ def test_queue_full_and_shutdown():
             deadline = time.monotonic() + 30
             while pool.depths()["pending"] < 1 and time.monotonic() < deadline:  # until the first is admitted
                 time.sleep(0.005)
-            err = rpc_error(lambda: stub.Animate(pb2.AnimateRequest(audio=SHORT[0].read_bytes(), transcribe=False), timeout=60))
+            err = rpc_error(
+                lambda: stub.Animate(pb2.AnimateRequest(audio=SHORT[0].read_bytes(), transcribe=False), timeout=60)
+            )
             assert err is not None and err.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
             assert "the server is busy" in err.details() and "retry in" in err.details()
             assert first.result().info.frame_count > 0

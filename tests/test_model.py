@@ -71,7 +71,9 @@ def test_output_shape_and_padded_batch_equals_each_sequence_alone(variant):
         out = model(mel, text, style, lens, present)
         assert out.shape == (3, 90, 12)
         for i, n in enumerate(lengths):
-            alone = model(mel[i : i + 1, :n], text[i : i + 1, :n], style[i : i + 1], lens[i : i + 1], present[i : i + 1])
+            alone = model(
+                mel[i : i + 1, :n], text[i : i + 1, :n], style[i : i + 1], lens[i : i + 1], present[i : i + 1]
+            )
             assert torch.allclose(alone[0], out[i, :n], atol=1e-5)
             assert torch.all(out[i, n:] == 0)
 

@@ -143,7 +143,9 @@ def test_an_avatar_is_encoded_on_a_worker_process(served):
     client, _ = served
     path, text, _ = SHORT
     audio = (path.name, path.read_bytes(), "audio/wav")
-    head = client.post("/v1/animate", files={"audio": audio}, data={"text": text, "format": "glb", "content": "weights"})
+    head = client.post(
+        "/v1/animate", files={"audio": audio}, data={"text": text, "format": "glb", "content": "weights"}
+    )
     assert head.status_code == 200, head.text
     r = client.post("/v1/animate", files={"audio": audio, "avatar": ("head.glb", head.content, "model/gltf-binary")},
                     data={"text": text, "format": "glb"})  # fmt: skip

@@ -149,12 +149,19 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("train", help="train the joint audio-text model on a dataset")
-    p.add_argument("--dataset", required=True, action="append",
-                   help="KIND:DIR, e.g. faceformer:/data/BIWI or manifest:corpus/ (repeat to train on several)")
+    p.add_argument(
+        "--dataset",
+        required=True,
+        action="append",
+        help="KIND:DIR, e.g. faceformer:/data/BIWI or manifest:corpus/ (repeat to train on several)",
+    )
     p.add_argument("--val-split", help="validation split(s), comma-separated (default: val)")
     p.add_argument("--threads", type=int, help="torch threads")
-    p.add_argument("--lip-gap-weight", type=float,
-                   help="weight of an auxiliary lip-opening loss (weights datasets on the default head; 0: plain MSE)")
+    p.add_argument(
+        "--lip-gap-weight",
+        type=float,
+        help="weight of an auxiliary lip-opening loss (weights datasets on the default head; 0: plain MSE)",
+    )
     p.add_argument("--out", required=True, help="model directory to write (resumes when it holds a checkpoint)")
     p.add_argument("--epochs", type=int)
     p.add_argument("--config", help="JSON training settings (fields of TrainSettings; 'model' for architecture)")

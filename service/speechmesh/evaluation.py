@@ -148,6 +148,5 @@ def regions_for(card, dataset, lips_file, upper_file) -> tuple[np.ndarray | None
     return lips, upper, basis
 
 
-
 def write_report(result: dict[str, object], path: str | Path) -> None:
     Path(path).write_text(json.dumps(result, indent=2) + "\n")

@@ -87,4 +87,3 @@ def load_model_dir(path: str | Path) -> tuple[JointAudioTextModel, ModelCard]:
         raise ModelDirError(f"{weights} does not match the architecture in {CARD_FILE}: {exc}") from None
     model.eval()
     return model, card
-

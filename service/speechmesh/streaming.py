@@ -174,7 +174,9 @@ class StreamingMel:
             self._blocks.extend((x.reshape(-1, BLOCK) ** 2).mean(axis=1))
         n = self.samples.n
         # frame j reads padded[160 j : 160 j + 1024], padded = 512 zeros + samples (+ 512 zeros once ended)
-        total = 1 + n // FINE_HOP if self.ended else (max(0, (n - N_FFT // 2) // FINE_HOP + 1) if n >= N_FFT // 2 else 0)
+        total = (
+            1 + n // FINE_HOP if self.ended else (max(0, (n - N_FFT // 2) // FINE_HOP + 1) if n >= N_FFT // 2 else 0)
+        )
         if total > self.fine.n:
             self._compute(self.fine.n, total)
 
@@ -397,7 +399,11 @@ class StreamState:
         b = self.mel.samples.n if self.mel.ended else int(round(stop * SAMPLE_RATE / fps))
         audio = Audio(np.ascontiguousarray(self.mel.samples.view[a:b]))
         t0, t1 = start / fps, b / SAMPLE_RATE
-        words = [Word(w.word, max(0.0, w.start - t0), w.end - t0) for w in self.words.words if w.end > t0 and w.start < t1 + 1]
+        words = [
+            Word(w.word, max(0.0, w.start - t0), w.end - t0)
+            for w in self.words.words
+            if w.end > t0 and w.start < t1 + 1
+        ]
         return audio, words, self._window_phones(t0, t1)
 
     def _window_phones(self, t0: float, t1: float) -> list[Phone]:

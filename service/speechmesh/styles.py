@@ -31,7 +31,9 @@ def style_vector(styles: Sequence[str], spec: StyleSpec = None) -> np.ndarray:
             try:
                 spec = json.loads(text)
             except (ValueError, RecursionError) as exc:  # also nested too deep, an integer of 4300+ digits
-                raise UnknownStyleError(f"style mix is not valid JSON ({exc}); send e.g. {{\"{styles[0]}\": 1.0}}.") from None
+                raise UnknownStyleError(
+                    f'style mix is not valid JSON ({exc}); send e.g. {{"{styles[0]}": 1.0}}.'
+                ) from None
         else:
             return _one_hot(styles, text)
     if not isinstance(spec, Mapping) or not spec:

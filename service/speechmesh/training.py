@@ -117,9 +117,7 @@ def trim(f: ClipFeatures, n: int) -> ClipFeatures:
 
 
 def to_tensors(batch: BatchInputs) -> tuple[torch.Tensor, ...]:
-    return tuple(
-        torch.from_numpy(a) for a in (batch.mel, batch.text, batch.style, batch.lengths, batch.text_present)
-    )
+    return tuple(torch.from_numpy(a) for a in (batch.mel, batch.text, batch.style, batch.lengths, batch.text_present))
 
 
 def padded_targets(items: Sequence[Prepared]) -> torch.Tensor:
@@ -148,7 +146,9 @@ def lip_gap_direction_for(dataset: Dataset) -> torch.Tensor | None:
     return torch.from_numpy(direction / (scale or np.abs(direction).max())).float()
 
 
-def lip_gap_loss(pred: torch.Tensor, target: torch.Tensor, lengths: torch.Tensor, direction: torch.Tensor) -> torch.Tensor:
+def lip_gap_loss(
+    pred: torch.Tensor, target: torch.Tensor, lengths: torch.Tensor, direction: torch.Tensor
+) -> torch.Tensor:
     """MSE of the (floored) lip opening over valid frames."""
     mask = (torch.arange(pred.shape[1]).unsqueeze(0) < lengths.unsqueeze(1)).to(pred.dtype)
     gap_pred = torch.relu(pred @ direction)

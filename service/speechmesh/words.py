@@ -56,8 +56,7 @@ def parse_words(value: str | bytes | Sequence[dict], duration: float | None = No
             value = json.loads(value)
         except (ValueError, RecursionError) as exc:  # also not UTF-8, nested too deep, an integer of 4300+ digits
             raise InvalidWordsError(
-                f"`words` is not valid JSON ({exc}); send a list like "
-                '[{"word": "hello", "start": 0.1, "end": 0.4}].'
+                f'`words` is not valid JSON ({exc}); send a list like [{{"word": "hello", "start": 0.1, "end": 0.4}}].'
             ) from None
     if not isinstance(value, list):
         raise InvalidWordsError(

@@ -207,7 +207,11 @@ def load_datasets(specs: str | list[str] | tuple[str, ...]) -> Dataset:
         return parts[0]
     first = parts[0]
     for spec, d in zip(specs[1:], parts[1:], strict=True):
-        if (d.output_space, d.output_dim, list(d.basis_names)) != (first.output_space, first.output_dim, list(first.basis_names)):
+        if (d.output_space, d.output_dim, list(d.basis_names)) != (
+            first.output_space,
+            first.output_dim,
+            list(first.basis_names),
+        ):
             raise DatasetError(
                 f"{spec} holds {d.output_space} × {d.output_dim} but {specs[0]} holds "
                 f"{first.output_space} × {first.output_dim}; datasets trained together must share the output space."

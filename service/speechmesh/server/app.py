@@ -79,7 +79,19 @@ REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
 RESULT_HEADERS = ["X-Request-ID", "X-Frame-Count", "X-FPS", "X-Duration", "X-Shape", "X-Content", "X-Model",
                   "X-Backend", "X-Blendshape-Names", "X-Word-Source", "X-Text-Used", "X-Words", "X-Words-Omitted",
                   "X-Notes", "X-Avatar-Unmatched", "X-Avatar-Missing", "Server-Timing", "Retry-After", "Content-Disposition"]  # fmt: skip
-FORM_FIELDS = ("audio", "avatar", "text", "words", "style", "content", "format", "backend", "transcribe", "blinks", "seed")
+FORM_FIELDS = (
+    "audio",
+    "avatar",
+    "text",
+    "words",
+    "style",
+    "content",
+    "format",
+    "backend",
+    "transcribe",
+    "blinks",
+    "seed",
+)
 
 
 # --- the request --------------------------------------------------------------------------------------------------
@@ -220,8 +232,10 @@ ANIMATE_RESPONSES: dict[int | str, dict[str, Any]] = {
             "application/json": {"schema": {"type": "object", "description": "format json: speechmesh.weights/1"}},
         },  # fmt: skip
     },
-    400: _problem("bad input: no audio, too short, bad words, unknown style, format, content or backend, a "
-                  "transcript too long or not UTF-8, a malformed multipart body"),
+    400: _problem(
+        "bad input: no audio, too short, bad words, unknown style, format, content or backend, a "
+        "transcript too long or not UTF-8, a malformed multipart body"
+    ),
     401: _problem("an API key is required"),
     408: _problem("the request body stopped arriving (or arrived too slowly)"),
     413: _problem("the upload or the audio is too large"),
@@ -619,7 +633,9 @@ def resolve_backend(name: str | None, default: str, has_model: bool) -> str:
 # --- the app ----------------------------------------------------------------------------------------------------
 
 
-def create_app(settings: ServerSettings | None = None, *, pool: WorkerPool | None = None, grpc: bool = False) -> FastAPI:
+def create_app(
+    settings: ServerSettings | None = None, *, pool: WorkerPool | None = None, grpc: bool = False
+) -> FastAPI:
     """An app with its own worker pool (started by the app's lifespan) and its own metrics registry.
 
     ``grpc``: the lifespan also serves the gRPC front end on ``settings.grpc_port``, over the same pool.

@@ -91,7 +91,11 @@ class _Failure(Exception):
 
     def metadata(self, request_id: str) -> tuple[tuple[str, str], ...]:
         """Trailing metadata: the problem kind REST puts in problem+json, so clients tell errors apart alike."""
-        return (("speechmesh-kind", self.kind), ("x-request-id", request_id)) if self.kind else (("x-request-id", request_id),)
+        return (
+            (("speechmesh-kind", self.kind), ("x-request-id", request_id))
+            if self.kind
+            else (("x-request-id", request_id),)
+        )
 
 
 def _failure(exc: BaseException, request_id: str, metrics: Metrics) -> _Failure:
@@ -102,8 +106,9 @@ def _failure(exc: BaseException, request_id: str, metrics: Metrics) -> _Failure:
             metrics.rejected.labels(exc.kind).inc()
         return _Failure(status_code(exc), exc.detail, exc.kind)
     log.error("unhandled error in gRPC request %s", request_id, exc_info=exc)
-    return _Failure(grpc.StatusCode.INTERNAL, f"an internal error occurred; report the request id {request_id}.",
-                    "internal-error")
+    return _Failure(
+        grpc.StatusCode.INTERNAL, f"an internal error occurred; report the request id {request_id}.", "internal-error"
+    )
 
 
 def _request_id(context: grpc.aio.ServicerContext) -> str:
@@ -334,9 +339,13 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
             fmt = check_format(fmt)
         content = CONTENTS.get(request.content, str(request.content))
         check_content(content)
-        backend = resolve_backend(BACKENDS.get(request.backend, str(request.backend)), self.settings.backend, self.pipeline.has_model)
+        backend = resolve_backend(
+            BACKENDS.get(request.backend, str(request.backend)), self.settings.backend, self.pipeline.has_model
+        )
         if not request.audio:
-            raise MissingAudioError("no audio: put the audio file's bytes (WAV, FLAC, OGG, MP3) in AnimateRequest.audio.")
+            raise MissingAudioError(
+                "no audio: put the audio file's bytes (WAV, FLAC, OGG, MP3) in AnimateRequest.audio."
+            )
         check_text_length(request.text, self.settings.max_text_chars)
         words = [{"word": w.word, "start": w.start, "end": w.end} for w in request.words] or None
         transcribe = request.transcribe if request.HasField("transcribe") else True  # unset: true, as over REST

@@ -29,7 +29,9 @@ class ServerSettings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     grpc_port: int = Field(50051, ge=0, le=65535, description="the gRPC front end's port; 0: no gRPC")
-    grpc_max_streams_per_connection: int = Field(32, ge=1, description="concurrent gRPC streams one connection may open")
+    grpc_max_streams_per_connection: int = Field(
+        32, ge=1, description="concurrent gRPC streams one connection may open"
+    )
     stream_lookahead_seconds: float = Field(0.3, ge=0, le=5, description="default lookahead of StreamAnimate")
 
     # --- the pipeline ---
@@ -161,12 +163,16 @@ def read_api_keys_file(path: Path) -> list[str]:
     try:
         text = Path(path).read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"cannot read the API keys file {str(path)!r} ({exc}); give a UTF-8 file, one key a line.") from None
+        raise ValueError(
+            f"cannot read the API keys file {str(path)!r} ({exc}); give a UTF-8 file, one key a line."
+        ) from None
     keys = [line.strip() for line in text.splitlines()]
     keys = [k for k in keys if k and not k.startswith("#")]
     bad = [i + 1 for i, k in enumerate(keys) if any(ch.isspace() for ch in k)]
     if bad:
         raise ValueError(f"the API keys file {str(path)!r} has keys with spaces inside (key {bad[0]}); one key a line.")
     if not keys:
-        raise ValueError(f"the API keys file {str(path)!r} holds no keys; write one key a line, or do not give the file.")
+        raise ValueError(
+            f"the API keys file {str(path)!r} holds no keys; write one key a line, or do not give the file."
+        )
     return keys
