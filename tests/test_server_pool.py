@@ -102,25 +102,51 @@ def test_sixteen_simultaneous_http_requests_batch_and_equal_their_sequential_run
 
 
 def test_preprocessing_processes_and_the_server_hold_torch_and_blas_to_one_thread_each():
-    """Idle OpenBLAS threads busy-wait after every call: unheld, one request at a time kept 1.6 cores busy."""
+    """Idle OpenBLAS threads busy-wait after every call: unheld, one request at a time kept 1.7 cores busy.
+
+    The server's own process is checked in a fresh interpreter, as `speechmesh serve` starts: this one's libraries
+    have been through every earlier test's pools."""
+    import json
+    import subprocess
+    import sys
+
     import torch
     from threadpoolctl import threadpool_info
 
     def blas_threads(info: list[dict]) -> set[int]:
         return {lib["num_threads"] for lib in info if lib["user_api"] == "blas"}
 
-    torch_before, blas_before = torch.get_num_threads(), blas_threads(threadpool_info())
     pool = WorkerPool(PipelineSettings(model_dir=shared_model_dir()),
                       PoolSettings(workers=1, prepare_mode="process", warmup=False))  # fmt: skip
     pool.start()
     try:
-        assert blas_threads(pool._executor.submit(threadpool_info).result()) == {1}
+        path, text, _ = SHORT[0]
+        pool.run(AnimateRequest(audio=path.read_bytes(), text=text), timeout=60)  # loads what a request needs
+        in_worker = pool._executor.submit(threadpool_info).result()
+        assert blas_threads(in_worker) == {1}, in_worker
         assert pool._executor.submit(torch.get_num_threads).result() == 1
-        assert blas_threads(threadpool_info()) == {1}
     finally:
         pool.close()
-    assert torch.get_num_threads() == torch_before  # given back: the process may train or export next
-    assert blas_threads(threadpool_info()) == blas_before
+
+    script = f"""
+import json, torch
+from threadpoolctl import threadpool_info
+from speechmesh.pipeline import AnimateRequest, PipelineSettings
+from speechmesh.server.pool import PoolSettings, WorkerPool
+blas = lambda: sorted({{lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"}})
+before = (torch.get_num_threads(), blas())
+pool = WorkerPool(PipelineSettings(model_dir={str(shared_model_dir())!r}), PoolSettings(workers=1, prepare_mode="thread"))
+pool.start()
+pool.run(AnimateRequest(audio=open({str(path)!r}, "rb").read(), text={text!r}), timeout=60)
+held = (torch.get_num_threads(), blas())
+pool.close()
+print(json.dumps({{"before": before, "held": held, "after": (torch.get_num_threads(), blas())}}))
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    seen = json.loads(done.stdout.strip().splitlines()[-1])
+    assert seen["held"] == [1, [1]], seen
+    assert seen["after"] == seen["before"], seen  # given back: the process may train or export next
 
 
 # --- backpressure, deadlines, drops -------------------------------------------------------------------------------

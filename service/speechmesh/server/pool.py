@@ -171,13 +171,9 @@ def pick_batch(lengths: Sequence[int], max_size: int, max_padding: float) -> lis
 _WORKER_PIPELINE: Pipeline | None = None  # in a worker process
 
 
-def limit_compute_threads(n: int) -> Callable[[], None]:
-    """Hold torch's and BLAS's thread pools in this process to ``n`` threads; returns what undoes it.
-
-    The server's parallelism is its workers. Left at one thread per core, OpenBLAS's idle threads busy-wait after
-    every call (the mel filterbank, the text model's matrices) and take the core another request needs: with one
-    request at a time, preprocessing kept 1.6 cores busy instead of 1 (docs/benchmarks.md, REST notes).
-    """
+def _set_compute_threads(n: int) -> Callable[[], None]:
+    """Torch's and BLAS's thread pools in this process to ``n`` threads; returns what puts them back."""
+    import scipy.linalg  # noqa: F401 - scipy's own OpenBLAS, which a request would load later, beyond the limit
     import torch
     from threadpoolctl import threadpool_limits
 
@@ -192,14 +188,78 @@ def limit_compute_threads(n: int) -> Callable[[], None]:
     return restore
 
 
+class _ComputeThreads:
+    """The process's thread limits, held while any pool runs, until the last one lets go (pools may overlap: a
+    reload, tests, REST and a second front end in one process)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._holders = 0
+        self._restore: Callable[[], None] | None = None
+
+    def hold(self, n: int) -> Callable[[], None]:
+        with self._lock:
+            undo = _set_compute_threads(n)  # again at every hold: libraries loaded since the last one get it too
+            if self._holders == 0:
+                self._restore = undo  # the limits from before the first hold are what the last release restores
+            self._holders += 1
+        released = threading.Event()
+
+        def release() -> None:
+            with self._lock:
+                if released.is_set():
+                    return
+                released.set()
+                self._holders -= 1
+                if self._holders == 0 and self._restore is not None:
+                    self._restore()
+                    self._restore = None
+
+        return release
+
+
+_COMPUTE_THREADS = _ComputeThreads()
+
+
+def limit_compute_threads(n: int) -> Callable[[], None]:
+    """Hold torch's and BLAS's thread pools in this process to ``n`` threads; returns what lets go of the hold.
+
+    The server's parallelism is its workers. Left at one thread per core, OpenBLAS's idle threads busy-wait after
+    every call (the mel filterbank, the text model's matrices) and take the core another request needs: with one
+    request at a time, preprocessing kept 1.7 cores busy instead of 1 (docs/benchmarks.md, REST CPU per request).
+    """
+    return _COMPUTE_THREADS.hold(n)
+
+
 def _init_process(settings: PipelineSettings, warmup: bool, torch_threads: int) -> None:
     global _WORKER_PIPELINE
-    limit_compute_threads(torch_threads)
     # A worker only reads the model card; the torch engine skips building an ONNX Runtime session it never runs.
     _WORKER_PIPELINE = Pipeline(replace(settings, engine="torch"))
     _WORKER_PIPELINE.has_model  # noqa: B018 - load now, not on the first request
     if warmup:
         warm_up(_WORKER_PIPELINE)
+    _set_compute_threads(torch_threads)  # after loading: threadpoolctl sets only the libraries loaded so far
+
+
+_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _start_forkserver(threads: int) -> None:
+    """Start this process's forkserver (once) with BLAS and OpenMP held to ``threads`` from their first load: a
+    library a worker loads only on some request is beyond threadpoolctl's reach at start-up."""
+    from multiprocessing import forkserver
+
+    saved = {name: os.environ.get(name) for name in _THREAD_VARIABLES}
+    for name in _THREAD_VARIABLES:
+        os.environ.setdefault(name, str(threads))  # an operator's own setting wins
+    try:
+        forkserver.ensure_running()
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
 
 
 def _process_pid() -> int:
@@ -304,8 +364,6 @@ class WorkerPool:
                 self._reset_after_close()
             self._started = True
         s = self.settings
-        # preprocessing threads, encodes and the torch engine run in this process too; close() gives them back
-        self._restore_threads = limit_compute_threads(s.torch_threads)
         if self.pipeline.has_model:
             # the first model worker is the shared pipeline; each further one gets its own session
             self._model_pipelines = [self.pipeline] + [Pipeline(self.pipeline.settings)
@@ -313,6 +371,9 @@ class WorkerPool:
             for p in self._model_pipelines:
                 _warm_model(p)
         self.pipeline.template  # noqa: B018 - finish() needs it
+        # Preprocessing threads, encodes and the torch engine run in this process too (after loading: threadpoolctl
+        # sets only the libraries loaded so far); close() lets go.
+        self._restore_threads = limit_compute_threads(s.torch_threads)
         self._executor = self._make_executor()
         self._warm_workers()
         self._threads = [threading.Thread(target=self._coordinate, name="speechmesh-coordinator", daemon=True)]
@@ -345,6 +406,7 @@ class WorkerPool:
         # rather than from this process (threads, ONNX Runtime and OpenMP pools do not survive fork safely).
         ctx = multiprocessing.get_context("forkserver")
         ctx.set_forkserver_preload(["speechmesh.pipeline", "speechmesh.exporters", "speechmesh.server.preload"])
+        _start_forkserver(s.torch_threads)
         return ProcessPoolExecutor(s.workers, mp_context=ctx, initializer=_init_process,
                                    initargs=(self.pipeline.settings, s.warmup, s.torch_threads))  # fmt: skip
 
