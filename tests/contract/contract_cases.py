@@ -49,6 +49,7 @@ class Case:
     content: str = "weights"
     expect: Problem | None = None  # None: a good input
     word_source: str | None = None  # good input: where its words must come from (REST's X-Word-Source names)
+    transcribe: bool | None = False  # None: not sent, so each front end's default (recognise the speech) applies
 
     @property
     def good(self) -> bool:
@@ -76,6 +77,7 @@ CASES: list[Case] = [
     Case("transcript", GOFORWARD, text="go forward ten meters", word_source="alignment"),
     Case("word_timestamps", CARDS, words=CARDS_WORDS, style="calm", word_source="caller"),
     Case("audio_only", LIBRIVOX, word_source="none"),
+    Case("recognised", GOFORWARD, transcribe=None, word_source="transcription"),  # REST and gRPC default alike
     Case("procedural", CARDS, text="ten of clubs", backend="procedural", word_source="alignment"),
     Case("style_mix", CARDS, words=CARDS_WORDS, style={"calm": 0.25, "stern": 0.75}, word_source="caller"),
     Case("offsets", CARDS, words=CARDS_WORDS, content="offsets", word_source="caller"),

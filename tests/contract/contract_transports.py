@@ -67,7 +67,9 @@ def _words(items: Any) -> list[tuple[str, float, float]]:
 
 def rest_fields(case: Case) -> dict[str, str]:
     """The multipart text fields of a case (every REST transport sends these)."""
-    fields = {"format": case.format or "npz", "content": case.content, "transcribe": "false"}
+    fields = {"format": case.format or "npz", "content": case.content}
+    if case.transcribe is not None:
+        fields["transcribe"] = str(case.transcribe).lower()
     if case.text is not None:
         fields["text"] = case.text
     if case.words is not None:
@@ -152,11 +154,13 @@ def grpc_request(case: Case, pb2: Any) -> Any:
         style = pb2.Style(name=case.style)
     elif case.style is not None:
         style = pb2.Style(mix=pb2.StyleMix(weights=case.style))
-    return pb2.AnimateRequest(
+    request = pb2.AnimateRequest(
         audio=case.audio_bytes(), text=case.text or "", words=[pb2.Word(**w) for w in case.words or []], style=style,
         content=pb2.Content.Value(case.content_enum), format=case.format or "", backend=case.backend_number,
-        transcribe=False,
     )  # fmt: skip
+    if case.transcribe is not None:
+        request.transcribe = case.transcribe
+    return request
 
 
 def _float_array(fa: Any) -> np.ndarray:
@@ -199,7 +203,7 @@ def _client_call(client: Any, case: Case, fmt: str | None) -> Outcome:
 
     try:
         r = client.animate(case.audio_bytes(), text=case.text, words=case.words, style=case.style, format=fmt,
-                           content=case.content, backend=case.backend, transcribe=False)  # fmt: skip
+                           content=case.content, backend=case.backend, transcribe=case.transcribe)  # fmt: skip
     except ApiError as exc:
         return Failure(detail=exc.detail, kind=exc.kind, status=exc.status, code=exc.code)
     return _client_result(r)
@@ -224,8 +228,8 @@ def python_grpc(case: Case, target: str) -> Outcome:
 
 def ts_case(case: Case) -> dict[str, Any]:
     doc: dict[str, Any] = {"id": case.id, "audio_b64": base64.b64encode(case.audio_bytes()).decode(),
-                           "format": case.format or "npz", "content": case.content, "transcribe": False}  # fmt: skip
-    for name in ("text", "words", "style", "backend"):
+                           "format": case.format or "npz", "content": case.content}  # fmt: skip
+    for name in ("text", "words", "style", "backend", "transcribe"):
         if getattr(case, name) is not None:
             doc[name] = getattr(case, name)
     return doc
@@ -258,8 +262,9 @@ def _ts_outcome(doc: dict[str, Any]) -> Outcome:
 
 def grpcurl_request(case: Case) -> dict[str, Any]:
     """The case as protobuf JSON, as a user of grpcurl would write it."""
-    doc: dict[str, Any] = {"audio": base64.b64encode(case.audio_bytes()).decode(), "content": case.content_enum,
-                           "transcribe": False}  # fmt: skip
+    doc: dict[str, Any] = {"audio": base64.b64encode(case.audio_bytes()).decode(), "content": case.content_enum}
+    if case.transcribe is not None:
+        doc["transcribe"] = case.transcribe
     if case.text is not None:
         doc["text"] = case.text
     if case.words is not None:

@@ -112,6 +112,8 @@ def test_reference_answer_is_what_the_case_asks_for(case: Case, call, served_mod
         assert r.words == [(w["word"], w["start"], w["end"]) for w in case.words or []]
     elif case.word_source == "alignment":
         assert [w for w, _, _ in r.words] == (case.text or "").split()
+    elif case.word_source == "transcription":  # recognised: "go forward ten meters", give or take the recogniser
+        assert "forward" in [w for w, _, _ in r.words]
     else:
         assert r.words == []
     assert r.backend == (case.backend or "model")
