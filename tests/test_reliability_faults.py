@@ -103,6 +103,35 @@ def test_a_request_held_through_two_worker_deaths_fails_fast_with_503_and_the_po
     assert pool.depths() == {"prepare_queue": 0, "preparing": 0, "batch_queue": 0, "pending": 0}
 
 
+def test_the_requests_a_death_caught_rerun_one_at_a_time_so_a_second_death_fails_only_its_own(long_clip):
+    """Two processes, each holding a long request, and one is killed: both requests run again, alone. Killing the
+    process of the first rerun fails that request only; the other still succeeds."""
+    app = create_app(server_settings(prepare_mode="process", workers=2, warmup=False, max_batch_wait=0.0))
+    with TestClient(app, raise_server_exceptions=False) as client:
+        pool = app.state.pool
+        results: list = []
+        threads = [threading.Thread(target=lambda: results.append(post(client, long_clip))) for _ in range(2)]
+        for t in threads:
+            t.start()
+        wait_until(lambda: pool.depths()["preparing"] == 2 and len(pool.worker_pids()) == 2)
+        time.sleep(0.2)  # inside both alignments
+        os.kill(pool.worker_pids()[0], signal.SIGKILL)  # the whole process pool breaks: both requests are caught
+        # the first rerun, alone on the new processes
+        wait_until(lambda: pool.stats.crashes == 1 and pool.depths()["preparing"] == 1 and pool.worker_pids())
+        assert pool.depths()["prepare_queue"] == 1  # the other rerun waits rather than run beside it
+        time.sleep(0.2)
+        for pid in pool.worker_pids():
+            os.kill(pid, signal.SIGKILL)
+        for t in threads:
+            t.join(timeout=120)
+        assert sorted(r.status_code for r in results) == [200, 503], [r.text for r in results]
+        failed = next(r for r in results if r.status_code == 503)
+        assert failed.json()["kind"] == "worker-crashed" and "died twice" in failed.json()["detail"]
+        assert pool.stats.crashes == 2
+        assert post(client, SHORT).status_code == 200
+        assert pool.depths() == {"prepare_queue": 0, "preparing": 0, "batch_queue": 0, "pending": 0}
+
+
 def test_a_worker_that_dies_while_idle_is_replaced_before_the_next_request(served):
     client, pool = served
     [pid] = pool.worker_pids()

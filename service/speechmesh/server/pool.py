@@ -227,6 +227,7 @@ def limit_compute_threads(n: int) -> Callable[[], None]:
     The server's parallelism is its workers. Left at one thread per core, OpenBLAS's idle threads busy-wait after
     every call (the mel filterbank, the text model's matrices) and take the core another request needs: with one
     request at a time, preprocessing kept 1.7 cores busy instead of 1 (docs/benchmarks.md, REST CPU per request).
+    Giving torch's count back is best effort: OpenMP keeps it per thread, for threads that have already run torch.
     """
     return _COMPUTE_THREADS.hold(n)
 
@@ -343,6 +344,7 @@ class WorkerPool:
         self._events: queue.Queue = queue.Queue()
         self._waiting: collections.deque[_Job] = collections.deque()
         self._preparing = 0
+        self._alone: _Job | None = None  # a crash survivor being prepared with nothing beside it
         # stage 2: the batch queue
         self._batch_cond = threading.Condition()
         self._batch_queue: collections.deque[_Job] = collections.deque()
@@ -374,8 +376,17 @@ class WorkerPool:
         # Preprocessing threads, encodes and the torch engine run in this process too (after loading: threadpoolctl
         # sets only the libraries loaded so far); close() lets go.
         self._restore_threads = limit_compute_threads(s.torch_threads)
-        self._executor = self._make_executor()
-        self._warm_workers()
+        try:
+            self._executor = self._make_executor()
+            self._warm_workers()
+        except BaseException:  # nothing started: let go of the limits and the processes; a later start() tries afresh
+            if self._executor is not None:
+                self._executor.shutdown(wait=False, cancel_futures=True)
+                self._executor = None
+            self._restore_threads()
+            self._restore_threads = lambda: None
+            self._started = False
+            raise
         self._threads = [threading.Thread(target=self._coordinate, name="speechmesh-coordinator", daemon=True)]
         for i, p in enumerate(self._model_pipelines or [self.pipeline]):
             self._threads.append(threading.Thread(target=self._infer_loop, args=(p,), name=f"speechmesh-model-{i}",
@@ -392,6 +403,7 @@ class WorkerPool:
         self._events = queue.Queue()
         self._waiting.clear()
         self._preparing = 0
+        self._alone = None
         self._batch_queue.clear()
         self._threads = []
         self._executor = None
@@ -406,7 +418,8 @@ class WorkerPool:
         # rather than from this process (threads, ONNX Runtime and OpenMP pools do not survive fork safely).
         ctx = multiprocessing.get_context("forkserver")
         ctx.set_forkserver_preload(["speechmesh.pipeline", "speechmesh.exporters", "speechmesh.server.preload"])
-        _start_forkserver(s.torch_threads)
+        if self._executor is None:  # at start; a replacement reuses the running forkserver (and leaves os.environ be)
+            _start_forkserver(s.torch_threads)
         return ProcessPoolExecutor(s.workers, mp_context=ctx, initializer=_init_process,
                                    initargs=(self.pipeline.settings, s.warmup, s.torch_threads))  # fmt: skip
 
@@ -650,17 +663,26 @@ class WorkerPool:
             if isinstance(event, _Job):
                 self._waiting.append(event)
             else:
+                if event[0] is self._alone:
+                    self._alone = None
+                self._on_prepared(*event)  # before the count drops: the batcher must not see a gap in between
                 self._preparing -= 1
-                self._on_prepared(*event)
             self._dispatch()
+            if self._preparing == 0 and not self._waiting:
+                with self._batch_cond:  # nothing more is coming: a batch waiting for company can go now
+                    self._batch_cond.notify_all()
 
     def _dispatch(self) -> None:
         assert self._executor is not None
-        while self._waiting and self._preparing < self.settings.workers:
-            job = self._waiting.popleft()
+        while self._waiting and self._preparing < self.settings.workers and self._alone is None:
+            job = self._waiting[0]
+            if job.crashes_survived and self._preparing and self._live(job, "prepare"):
+                break  # a request that was held by a dying process runs alone: a second death is then its own
+            self._waiting.popleft()
             if not self._live(job, "prepare"):
                 continue
             job.dispatched = time.monotonic()
+            self._preparing += 1  # counted before the submit, so the batcher never sees it neither queued nor preparing
             executor = self._executor
             try:
                 fut = self._submit_prepare(executor, job)
@@ -669,12 +691,15 @@ class WorkerPool:
                 try:
                     fut = self._submit_prepare(executor, job)
                 except (BrokenProcessPool, RuntimeError) as exc:
+                    self._preparing -= 1
                     self._fail(job, WorkerCrashedError(f"a preprocessing worker failed ({exc}); send it again."))
                     continue
             except RuntimeError as exc:  # shut down meanwhile
+                self._preparing -= 1
                 self._fail(job, WorkerCrashedError(f"a preprocessing worker failed ({exc}); send the request again."))
                 continue
-            self._preparing += 1
+            if job.crashes_survived:
+                self._alone = job
             fut.add_done_callback(lambda f, job=job, ex=executor: self._events.put((job, f, ex)))
 
     def _submit_prepare(self, executor: Executor, job: _Job) -> Future:
@@ -686,7 +711,7 @@ class WorkerPool:
         """New preprocessing processes in place of a pool one of whose processes died (once per broken pool).
 
         ProcessPoolExecutor fails every future it holds when any of its processes dies; ``_on_prepared`` runs those
-        requests once more on the replacement (encodes fail fast with WorkerCrashedError, 503).
+        requests once more on the replacement, one at a time (encodes fail fast with WorkerCrashedError, 503).
         """
         with self._executor_lock:
             if broken is not self._executor or self._closed:
@@ -712,8 +737,8 @@ class WorkerPool:
         except BrokenProcessPool as exc:
             self._replace_executor(executor)
             # ProcessPoolExecutor fails every request its processes hold when one of them dies, and most of those
-            # only stood beside the one that killed it: each gets one more run, first in line. A request that was
-            # there for a second death (the one that kills the process, most likely) fails.
+            # only stood beside the one that killed it: each gets one more run, first in line and alone (see
+            # _dispatch), so that a request that kills its process again fails without taking others with it.
             if job.crashes_survived == 0 and self._live(job, "prepare"):
                 job.crashes_survived += 1
                 self._waiting.appendleft(job)

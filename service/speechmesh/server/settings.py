@@ -65,7 +65,10 @@ class ServerSettings(BaseSettings):
         "the event loop free; threads start instantly (tests, debugging)",
     )
     prepare_threads: int = Field(
-        1, ge=1, description="torch and BLAS threads per preprocessing worker; more than cores / workers only spin"
+        1,
+        ge=1,
+        description="torch and BLAS threads per preprocessing worker, and in the server's own process (streaming, "
+        "the torch engine); more than cores / workers only spin",
     )
     inference_workers: int = Field(1, ge=1, description="model workers, each with its own ONNX Runtime session")
     threads_per_worker: int = Field(1, ge=1, description="ONNX Runtime intra-op threads per model worker")
