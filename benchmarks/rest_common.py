@@ -3,29 +3,20 @@ machine, and docs/benchmarks.md."""
 
 from __future__ import annotations
 
-import csv
 import os
 import platform
 import re
-import socket
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SPEECH = ROOT.parent / "shared" / "speech"
-
-
-def clips() -> list[tuple[Path, str, float]]:
-    """(path, transcript, duration) of the real clips, shortest first."""
-    import soundfile as sf
-
-    with open(SPEECH / "manifest.tsv") as f:
-        rows = list(csv.DictReader(f, delimiter="\t"))
-    found = [(SPEECH / r["file"], r["transcript"], sf.info(str(SPEECH / r["file"])).duration) for r in rows]
-    return sorted(found, key=lambda c: c[2])
+sys.path.insert(0, str(ROOT / "tests"))
+# the live-server tests' helpers: the same real clips, free ports and serve-until-ready loop, written once
+from test_server_support import free_port  # noqa: E402, F401 - re-exported for the benchmarks
+from test_server_support import speech_clips as clips  # noqa: E402
+from test_server_support import start_serve as _start_serve  # noqa: E402
 
 
 def clip_near(seconds: float) -> tuple[Path, str, float]:
@@ -75,32 +66,11 @@ def write_section(path: Path, title: str, section: str) -> None:
     path.write_text(text.rstrip("\n") + "\n")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def start_serve(args: list[str], log_path: Path, *, env: dict[str, str] | None = None,
                 timeout: float = 300.0) -> tuple[subprocess.Popen, str]:  # fmt: skip
-    """``speechmesh serve ARGS`` (give --port) in a subprocess logging to ``log_path``, once /readyz answers 200.
-
-    Returns (process, base URL); exits with the log's path if the server stops or is not ready in time.
-    """
-    import httpx2 as httpx
-
-    port = args[args.index("--port") + 1]
-    with log_path.open("w") as log:
-        proc = subprocess.Popen([sys.executable, "-m", "speechmesh.cli", "serve", *args], stdout=log,
-                                stderr=subprocess.STDOUT, env=env, cwd=ROOT)  # fmt: skip
-    base = f"http://127.0.0.1:{port}"
-    end = time.monotonic() + timeout
-    while time.monotonic() < end and proc.poll() is None:
-        try:
-            if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
-                return proc, base
-        except httpx.TransportError:
-            pass
-        time.sleep(0.3)
-    proc.kill()
-    raise SystemExit(f"the server did not start; see {log_path}")
+    """``speechmesh serve ARGS`` (give --port) from the repository root, once /readyz answers 200; exits with the
+    log's tail if the server stops or is not ready in time."""
+    try:
+        return _start_serve(args, log_path, env=env, timeout=timeout, cwd=ROOT)
+    except RuntimeError as exc:
+        raise SystemExit(f"{exc}\n(the whole log: {log_path})") from None
