@@ -337,7 +337,7 @@ class WorkerPool:
         self._encodes: set[Future] = set()
         self._closed = False
         self._started = False
-        self._restore_threads: Callable[[], None] = lambda: None
+        self._release_threads: Callable[[], None] = lambda: None  # the thread-limit hold (start)
         self._up = False  # start() finished
         self._service_ema = 1.0  # seconds per request, for Retry-After
         # stage 1: the coordinator thread owns this deque and the count of jobs on workers
@@ -375,7 +375,7 @@ class WorkerPool:
         self.pipeline.template  # noqa: B018 - finish() needs it
         # Preprocessing threads, encodes and the torch engine run in this process too (after loading: threadpoolctl
         # sets only the libraries loaded so far); close() lets go.
-        self._restore_threads = limit_compute_threads(s.torch_threads)
+        self._release_threads = limit_compute_threads(s.torch_threads)
         try:
             self._executor = self._make_executor()
             self._warm_workers()
@@ -383,8 +383,7 @@ class WorkerPool:
             if self._executor is not None:
                 self._executor.shutdown(wait=False, cancel_futures=True)
                 self._executor = None
-            self._restore_threads()
-            self._restore_threads = lambda: None
+            self._release_threads()
             self._started = False
             raise
         self._threads = [threading.Thread(target=self._coordinate, name="speechmesh-coordinator", daemon=True)]
@@ -469,8 +468,7 @@ class WorkerPool:
         if self._executor is not None:
             self._executor.shutdown(wait=True, cancel_futures=True)
         self._light_encoder.shutdown(wait=True)
-        self._restore_threads()
-        self._restore_threads = lambda: None
+        self._release_threads()  # idempotent: a second close() lets go of nothing more
 
     async def aclose(self, timeout: float | None = 30.0) -> None:
         await asyncio.to_thread(self.close, timeout)
@@ -683,24 +681,24 @@ class WorkerPool:
                 continue
             job.dispatched = time.monotonic()
             self._preparing += 1  # counted before the submit, so the batcher never sees it neither queued nor preparing
-            executor = self._executor
             try:
-                fut = self._submit_prepare(executor, job)
-            except BrokenProcessPool:  # a worker died while idle: this job never reached it, so it gets new ones
-                executor = self._replace_executor(executor)
-                try:
-                    fut = self._submit_prepare(executor, job)
-                except (BrokenProcessPool, RuntimeError) as exc:
-                    self._preparing -= 1
-                    self._fail(job, WorkerCrashedError(f"a preprocessing worker failed ({exc}); send it again."))
-                    continue
-            except RuntimeError as exc:  # shut down meanwhile
+                executor, fut = self._submit_prepare_replacing(job)
+            except (BrokenProcessPool, RuntimeError) as exc:  # the new processes failed too, or shut down meanwhile
                 self._preparing -= 1
                 self._fail(job, WorkerCrashedError(f"a preprocessing worker failed ({exc}); send the request again."))
                 continue
             if job.crashes_survived:
                 self._alone = job
             fut.add_done_callback(lambda f, job=job, ex=executor: self._events.put((job, f, ex)))
+
+    def _submit_prepare_replacing(self, job: _Job) -> tuple[Executor, Future]:
+        executor = self._executor
+        assert executor is not None
+        try:
+            return executor, self._submit_prepare(executor, job)
+        except BrokenProcessPool:  # a worker died while idle: this job never reached it, so it gets new ones
+            executor = self._replace_executor(executor)
+            return executor, self._submit_prepare(executor, job)
 
     def _submit_prepare(self, executor: Executor, job: _Job) -> Future:
         if isinstance(executor, ProcessPoolExecutor):
