@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SPEECH = ROOT.parent / "shared" / "speech"
 sys.path.insert(0, str(ROOT / "service"))
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from rest_common import free_port  # noqa: E402
+from rest_common import cpu_seconds, free_port  # noqa: E402
 
 from speechmesh.server.proto import load  # noqa: E402
 
@@ -51,11 +51,6 @@ def clip_audio(seconds: float, offset: int) -> np.ndarray:
         total += len(x)
         k += 1
     return np.concatenate(parts)[: int(seconds * 16000)]
-
-
-def cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 async def one_stream(stub, audio: np.ndarray, lookahead: float, backend: int) -> dict:

@@ -1,5 +1,5 @@
 """What the service benchmarks share: a served `speechmesh serve`, the model it serves, the real clips, the
-machine, and docs/benchmarks.md."""
+machine and its processes' CPU (from /proc), and docs/benchmarks.md."""
 
 from __future__ import annotations
 
@@ -50,6 +50,35 @@ def model_dir(given: str | None) -> tuple[Path, str]:
     save_model_dir(out, model, card)
     export_onnx(out)
     return out, "an untrained stand-in with the paper's dimensions (the bundled model had not landed)"
+
+
+def _stat_fields(pid: int | str) -> list[str]:
+    """The fields of /proc/PID/stat after the command name (which may hold spaces and parentheses)."""
+    text = Path(f"/proc/{pid}/stat").read_text()
+    return text[text.rfind(")") + 2 :].split()
+
+
+def cpu_seconds(pid: int) -> float:
+    """User plus system CPU seconds a process has used, from /proc."""
+    fields = _stat_fields(pid)
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+
+
+def process_tree(root: int) -> set[int]:
+    """``root`` and its descendants (for a server: the forkserver and the preprocessing processes), from /proc."""
+    parents = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                parents[int(entry)] = int(_stat_fields(entry)[1])
+            except (OSError, IndexError, ValueError):  # ended meanwhile
+                continue
+    tree, grew = {root}, True
+    while grew:
+        found = {pid for pid, parent in parents.items() if parent in tree} - tree
+        tree |= found
+        grew = bool(found)
+    return tree
 
 
 def machine() -> str:

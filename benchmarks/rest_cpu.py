@@ -20,35 +20,19 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rest_common import clips, free_port, machine, model_dir, start_serve, write_section  # noqa: E402
+from rest_common import (  # noqa: E402
+    clips,
+    cpu_seconds,
+    free_port,
+    machine,
+    model_dir,
+    process_tree,
+    start_serve,
+    write_section,
+)
 from rest_throughput import load, request_body  # noqa: E402
 
 TITLE = "REST service: CPU per request"
-TICK = os.sysconf("SC_CLK_TCK")
-
-
-def cpu_seconds(pid: int) -> float:
-    text = Path(f"/proc/{pid}/stat").read_text()
-    fields = text[text.rfind(")") + 2 :].split()
-    return (int(fields[11]) + int(fields[12])) / TICK  # utime, stime
-
-
-def process_tree(root: int) -> set[int]:
-    """``root`` and its descendants (the forkserver and the preprocessing processes)."""
-    parents = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                text = Path(f"/proc/{entry}/stat").read_text()
-            except OSError:
-                continue
-            parents[int(entry)] = int(text[text.rfind(")") + 2 :].split()[1])
-    tree, grew = {root}, True
-    while grew:
-        found = {pid for pid, parent in parents.items() if parent in tree} - tree
-        tree |= found
-        grew = bool(found)
-    return tree
 
 
 def cpu_by_process(root: int) -> dict[int, float]:
