@@ -100,7 +100,7 @@ def one_request(client, base: str, body) -> float:
 
 def real_time_factor(base: str, clip: tuple[Path, str, float], repeats: int = 10) -> float:
     """Median latency of ``clip`` alone over its duration, on one keep-alive connection as an app's HTTP client
-    keeps it (a new httpx client per call adds about 50 ms of its own set-up, which is not the service's)."""
+    keeps it (a new httpx client per call would add its own set-up, which is not the service's)."""
     import httpx2 as httpx
 
     with httpx.Client() as client:
