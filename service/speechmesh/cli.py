@@ -18,7 +18,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     overrides = {"epochs": args.epochs, "seed": args.seed, "batch_size": args.batch_size, "lr": args.lr,
                  "text_model": args.text_model, "fps": args.fps, "patience": args.patience,
                  "model_id": args.model_id, "val_split": args.val_split, "threads": args.threads,
-                 "lip_gap_weight": args.lip_gap_weight}  # fmt: skip
+                 "lip_gap_weight": args.lip_gap_weight, "init_from": args.init_from,
+                 "phone_features": True if args.phone_features else None}  # fmt: skip
     if args.config:
         settings = TrainSettings.from_file(args.config, **overrides)
     else:
@@ -61,6 +62,30 @@ def cmd_import_livelink(args: argparse.Namespace) -> int:
     manifest = import_livelink(args.csv, args.wav, args.out, subject=args.subject, split=args.split, fps=args.fps)
     print(json.dumps({"manifest": str(manifest)}))
     return 0
+
+
+def cmd_import_video(args: argparse.Namespace) -> int:
+    """Talking-face videos → a manifest of real face motion (see speechmesh.video.importer)."""
+    import resource
+
+    from .video.importer import ImportSettings, import_videos
+
+    settings = ImportSettings(
+        out=Path(args.out), subject=args.subject, template=args.template, method=args.method,
+        transcripts=Path(args.transcripts) if args.transcripts else None,
+        align_dir=Path(args.align_dir) if args.align_dir else None, recognise=args.recognise,
+        split_every=args.split_every, tracker_model=Path(args.tracker_model) if args.tracker_model else None,
+        fps=args.fps,
+    )  # fmt: skip
+    summary = import_videos(args.videos, settings, log=lambda m: print(m, file=sys.stderr))
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    frames = summary.frames_tracked + summary.frames_lost
+    out = summary.to_dict()
+    out["cpu_ms_per_frame"] = round(1000 * (usage.ru_utime + usage.ru_stime) / max(frames, 1), 2)
+    print(f"imported {summary.clips} clips ({summary.seconds:.1f} s), {summary.frames_tracked} frames tracked, "
+          f"{summary.frames_lost} lost, {len(summary.refused)} refused", file=sys.stderr)  # fmt: skip
+    print(json.dumps(out, indent=2))
+    return 0 if summary.clips else 2
 
 
 def cmd_align(args: argparse.Namespace) -> int:
@@ -162,6 +187,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         help="weight of an auxiliary lip-opening loss (weights datasets on the default head; 0: plain MSE)",
     )
+    p.add_argument(
+        "--phone-features",
+        action="store_true",
+        help="give the text branch each frame's phones too (identity and timing), not only word vectors",
+    )
+    p.add_argument("--init-from", help="warm start from this model directory's weights")
     p.add_argument("--out", required=True, help="model directory to write (resumes when it holds a checkpoint)")
     p.add_argument("--epochs", type=int)
     p.add_argument("--config", help="JSON training settings (fields of TrainSettings; 'model' for architecture)")
@@ -202,6 +233,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="train")
     p.add_argument("--fps", type=float)
     p.set_defaults(func=cmd_import_livelink)
+
+    p = sub.add_parser("import-video", help="turn talking-face videos into a training manifest of real face motion")
+    p.add_argument("videos", nargs="+", help="video files or folders of them")
+    p.add_argument("--out", required=True, help="dataset folder to write (resumes an interrupted import)")
+    p.add_argument("--subject", required=True, help="the speaker's name: the style the model learns")
+    words = p.add_mutually_exclusive_group()
+    words.add_argument("--transcripts", help="file of 'CLIP_NAME transcript' lines, or a JSON {name: transcript}")
+    words.add_argument("--align-dir", help="folder of GRID-style CLIP_NAME.align word alignments")
+    words.add_argument("--recognise", action="store_true", help="recognise the speech (Whisper tiny.en)")
+    p.add_argument("--template", default="default", help="'default' (speechmesh's head) or an ARKit-named .glb")
+    p.add_argument("--method", choices=["landmarks", "blendshape"], default="landmarks",
+                   help="targets from a landmark solve (default) or from MediaPipe's calibrated scores")  # fmt: skip
+    p.add_argument("--split-every", type=int, default=10, help="every Nth clip is held out as 'test' (default 10)")
+    p.add_argument("--tracker-model", help="your own MediaPipe face_landmarker.task (default: the bundled one)")
+    p.add_argument("--fps", type=float, default=25.0, help="frame rate of the targets (the model's)")
+    p.set_defaults(func=cmd_import_video)
 
     p = sub.add_parser("align", help="print the timed words and phones the front end finds in a clip")
     p.add_argument("audio")

@@ -75,3 +75,18 @@ class TemplateError(SpeechmeshError):
     """A face template or avatar file cannot be read or is inconsistent."""
 
     kind = "bad-template"
+
+
+class VideoError(SpeechmeshError):
+    """A video file cannot be read, has no audio, or its face cannot be tracked."""
+
+    http_status = 415
+    kind = "unreadable-video"
+
+
+class TrackerModelError(SpeechmeshError):
+    """The face tracker's model file is missing, or is not the one it claims to be."""
+
+    http_status = 500
+    grpc_code = "FAILED_PRECONDITION"
+    kind = "bad-tracker-model"

@@ -110,7 +110,7 @@ def evaluate(
             f"{dataset.output_space} × {dataset.output_dim}"
         )
     lips, upper, basis = regions_for(card, dataset, lips_file, upper_file)
-    settings = TrainSettings(fps=card.fps, text_model=card.text_model)
+    settings = TrainSettings(fps=card.fps, text_model=card.text_model, phone_features=card.config.phone_dim > 0)
     cache = Path(cache_dir) if cache_dir else Path(model_dir) / "cache"
     items = prepare(dataset, examples, settings, cache, card.styles, desc=f"{split} features")
     per_clip = []
@@ -118,8 +118,11 @@ def evaluate(
         pred = predictor.predict(prepared.features, style)
         if card.output_space == "weights":
             pred = np.clip(pred, 0.0, 1.0)
+        known = np.isfinite(prepared.target).all(axis=1)  # frames whose ground truth exists (a tracked face)
+        if not known.any():
+            continue
         m = sequence_metrics(
-            pred, prepared.target, output_space=card.output_space, names=card.basis_names,
+            pred[known], prepared.target[known], output_space=card.output_space, names=card.basis_names,
             basis=basis, lips=lips, upper=upper,
         )  # fmt: skip
         per_clip.append({"id": prepared.example.id, **m})

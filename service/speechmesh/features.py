@@ -86,9 +86,12 @@ def extract_features(
     text_model: str | None = None,
     transcribe_missing: bool = True,
     word_vectors: bool = True,
+    phone_features: bool = False,
 ) -> ClipFeatures:
-    """Features of one clip; ``word_vectors=False`` skips the language model (the procedural backend)."""
-    from .text_features import text_frame_features, text_model_info
+    """Features of one clip; ``word_vectors=False`` skips the language model (the procedural backend);
+    ``phone_features`` appends each frame's phone shares (``text_features.phone_frame_features``) to the word
+    vectors, for models trained with them."""
+    from .text_features import PHONES, phone_frame_features, text_frame_features, text_model_info
 
     t0 = time.perf_counter()
     mel = mel_features(audio, fps)
@@ -102,8 +105,11 @@ def extract_features(
         text_frames = np.zeros((n, 0), dtype=np.float32)
     elif words_:
         text_frames = text_frame_features(words_, n, fps, model=text_model)
+        if phone_features:
+            text_frames = np.concatenate([text_frames, phone_frame_features(phones_, n, fps)], axis=1)
     else:
-        text_frames = np.zeros((n, text_model_info(text_model).dim), dtype=np.float32)
+        width = text_model_info(text_model).dim + (len(PHONES) if phone_features else 0)
+        text_frames = np.zeros((n, width), dtype=np.float32)
     t3 = time.perf_counter()
     return ClipFeatures(
         mel=mel,

@@ -172,3 +172,56 @@ def clip_metrics(
         "opening_correlation": opening_correlation(gap, loudness),
         "upper_face_activity": upper_face_activity(weights, names),
     }
+
+
+# --- against a real face: the tracked lip opening of a human speaker -------------------------------------------
+
+
+def lagged_correlation(system: np.ndarray, human: np.ndarray, mask: np.ndarray, lag: int) -> float:
+    """Pearson r of ``system[t + lag]`` with ``human[t]`` over the frames t where ``mask`` holds and both exist.
+
+    A positive best lag means the system moves later than the human, a negative one earlier. NaN (a lost
+    face) and frames shifted past either end are left out; NaN when fewer than 3 frames remain or either side
+    is constant.
+    """
+    s, h = np.asarray(system, dtype=np.float64), np.asarray(human, dtype=np.float64)
+    n = len(h)
+    t = np.arange(n)
+    keep = np.asarray(mask, dtype=bool) & (t + lag >= 0) & (t + lag < n)
+    t = t[keep]
+    a, b = s[t + lag], h[t]
+    ok = np.isfinite(a) & np.isfinite(b)
+    a, b = a[ok], b[ok]
+    if a.size < 3 or a.std() < 1e-12 or b.std() < 1e-12:
+        return float("nan")
+    return float(np.corrcoef(a, b)[0, 1])
+
+
+def phone_frames(phone: Phone, fps: float, n_frames: int) -> np.ndarray:
+    """Frames a phone touches, its span widened by half a frame each side (alignment is good to about that)."""
+    first = max(0, int(np.floor((phone.start - 0.5 / fps) * fps)))
+    last = min(n_frames, max(first + 1, int(np.ceil((phone.end + 0.5 / fps) * fps))))
+    return np.arange(first, last)
+
+
+def shut_at_bilabials(gap: np.ndarray, phones: Sequence[Phone], fps: float, speaking: np.ndarray) -> np.ndarray:
+    """Per P/B/M phone, whether the lips shut somewhere over it: the smallest gap over ``phone_frames`` is at
+    most 20 % of the median gap while speaking. NaN gaps (a lost face) never count as shut."""
+    gap = np.asarray(gap, dtype=np.float64)
+    speaking = np.asarray(speaking, dtype=bool) & np.isfinite(gap)
+    threshold = _closed_threshold(np.nan_to_num(gap, nan=np.inf), speaking)
+    out = []
+    for p in phones:
+        if p.phone.upper().rstrip("012") not in BILABIALS:
+            continue
+        frames = phone_frames(p, fps, len(gap))
+        values = gap[frames]
+        out.append(bool(np.isfinite(values).any() and np.nanmin(values) <= threshold))
+    return np.asarray(out, dtype=bool)
+
+
+def bilabial_agreement(system_shut: np.ndarray, human_shut: np.ndarray) -> tuple[float, int]:
+    """(share of the bilabials where the human's lips shut at which the system's shut too, how many those are)."""
+    human_shut = np.asarray(human_shut, dtype=bool)
+    n = int(human_shut.sum())
+    return (float(np.asarray(system_shut, dtype=bool)[human_shut].mean()) if n else float("nan")), n

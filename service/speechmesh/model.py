@@ -34,7 +34,8 @@ class ModelConfig:
     """Every dimension of the network; defaults are the paper's (with a 384-d MiniLM text model)."""
 
     n_mels: int = 128
-    text_dim: int = 384  # GPT-2 small: 768
+    text_dim: int = 384  # per-frame text input: word vectors (GPT-2 small: 768), then phone_dim phone shares
+    phone_dim: int = 0  # the last columns of the text input: phone identity and timing (text_features.PHONES)
     n_styles: int = 6  # one-hot speaking styles (the paper's six BIWI training subjects)
     output_dim: int = 52  # 3V for vertex offsets (BIWI: 70110), K for basis weights
     conv_channels: int = 128

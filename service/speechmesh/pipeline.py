@@ -153,6 +153,7 @@ class Pipeline:
             text_model=text_model,
             transcribe_missing=request.transcribe,
             word_vectors=backend == "model",
+            phone_features=backend == "model" and self.predictor.card.config.phone_dim > 0,
         )
         request = replace(request, backend=backend)
         return Prepared(request, audio, features, style, {"decode": decode_s, **features.timings})

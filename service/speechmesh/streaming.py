@@ -225,8 +225,12 @@ def check_words(items: Sequence[dict]) -> list[Word]:
 class WordTrack:
     """The words known so far, their contextual vectors (one text-model run per list of words) and phones."""
 
-    def __init__(self, fps: float, text_model: str | None, dim: int, vectors: bool = True) -> None:
+    def __init__(
+        self, fps: float, text_model: str | None, dim: int, vectors: bool = True, phone_features: bool = False
+    ) -> None:
+        """``dim``: the word vectors' width; ``phone_features`` appends the phone shares that such models take."""
         self.fps, self.text_model, self.dim, self.want_vectors = fps, text_model, dim, vectors
+        self.phone_features = phone_features
         self.words: list[Word] = []
         self._vectors: tuple[tuple[Word, ...], np.ndarray] | None = None
         self._phones: tuple[tuple[Word, ...], list[Phone]] | None = None
@@ -267,7 +271,20 @@ class WordTrack:
         return self._phones[1]
 
     def frames(self, a: int, b: int, n_total: int | None) -> np.ndarray:
-        """``text_frame_features`` rows [a, b) from the known words; ``n_total``: the clip's frames, once known."""
+        """``text_frame_features`` rows [a, b) from the known words (then the phone shares, for models that take
+        them); ``n_total``: the clip's frames, once known."""
+        words = self._word_frames(a, b, n_total)
+        if not (self.phone_features and self.want_vectors):
+            return words
+        from .text_features import PHONES, phone_frame_features
+
+        if not self.words:
+            return np.zeros((b - a, self.dim + len(PHONES)), np.float32)
+        shifted = [Phone(p.phone, p.start - a / self.fps, p.end - a / self.fps) for p in self.phones()
+                   if p.end * self.fps > a and p.start * self.fps < b]  # fmt: skip
+        return np.concatenate([words, phone_frame_features(shifted, b - a, self.fps)], axis=1)
+
+    def _word_frames(self, a: int, b: int, n_total: int | None) -> np.ndarray:
         from .text_features import frames_from_words
 
         out_len = b - a

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from .errors import InvalidWordsError, ModelDirError
-from .words import Word
+from .words import Phone, Word
 
 DEFAULT_TEXT_MODEL: str = "minilm"
 
@@ -357,3 +357,31 @@ def text_frame_features(words: Sequence[Word], n_frames: int, fps: float, model:
         return np.zeros((n_frames, text_model_info(model).dim), dtype=np.float32)
     vectors = word_embeddings([w.word for w in words], model=model)
     return smooth_frames(frames_from_words(words, vectors, n_frames, fps)).astype(np.float32)
+
+
+# --- phone identity and timing ---------------------------------------------------------------------------------
+
+# ARPAbet without stress, as pocketsphinx's US-English dictionary writes it. Word vectors are smoothed over 16
+# frames and carry no phone positions, so a model that must close its lips for a 60 ms "b" also gets, per
+# frame, which phones it covers.
+PHONES: tuple[str, ...] = (
+    "AA AE AH AO AW AY B CH D DH EH ER EY F G HH IH IY JH K L M N NG OW OY P R S SH T TH UH UW V W Y Z ZH"
+).split()
+_PHONE_INDEX = {p: i for i, p in enumerate(PHONES)}
+
+
+def phone_frame_features(phones: Sequence[Phone], n_frames: int, fps: float) -> np.ndarray:
+    """``(n_frames, len(PHONES))`` float32: the share of each frame's interval [i/fps, (i+1)/fps) that each phone
+    covers (so a phone shorter than a frame still shows, in proportion). Silence and unknown labels are 0."""
+    out = np.zeros((n_frames, len(PHONES)), dtype=np.float32)
+    for p in phones:
+        k = _PHONE_INDEX.get(p.phone.upper().rstrip("012"))
+        if k is None or not p.end > p.start:
+            continue
+        first = max(int(math.floor(p.start * fps)), 0)
+        last = min(int(math.ceil(p.end * fps)), n_frames)
+        for i in range(first, last):
+            overlap = min(p.end, (i + 1) / fps) - max(p.start, i / fps)
+            if overlap > 0:
+                out[i, k] += overlap * fps
+    return np.minimum(out, 1.0)

@@ -28,7 +28,7 @@ from .inference import BatchInputs, collate
 from .model import JointAudioTextModel, ModelConfig, count_parameters
 from .modeldir import ModelCard, read_card, save_model_dir, write_card
 from .styles import style_vector
-from .text_features import text_model_info
+from .text_features import PHONES, text_model_info
 
 CHECKPOINT_FILE = "checkpoint.pt"
 
@@ -51,6 +51,12 @@ class TrainSettings:
     # the opening at jawOpen = 1. 0 is the paper's plain MSE. Short bilabial closures barely move the MSE of 52
     # channels, so a model trained on MSE alone smooths them away; the opening is linear in the weights.
     lip_gap_weight: float = 0.0
+    # Append each frame's phone shares (text_features.PHONES) to the word vectors: the phones' identity and
+    # timing, which 16-frame-smoothed word vectors do not carry (a model needs them to time its own closures).
+    phone_features: bool = False
+    # Start from this model directory's weights (warm start): layers of the same shape are copied, new
+    # text-input columns start at zero, and a new style starts as the mean of the old ones.
+    init_from: str | None = None
 
     @classmethod
     def from_file(cls, path: str | Path, **overrides: object) -> TrainSettings:
@@ -82,6 +88,7 @@ def prepare(
         key = cache_key(
             str(ex.audio_path), ex.audio_path.stat().st_mtime_ns if ex.audio_path.exists() else 0,
             ex.transcript, [w.__dict__ for w in ex.words or []], settings.fps, settings.text_model,
+            *(["phones"] if settings.phone_features else []),
         )  # fmt: skip
         path = cache_dir / f"{key}.npz"
         if path.is_file():
@@ -97,6 +104,7 @@ def prepare(
                 words=ex.words,
                 phones=ex.phones,
                 text_model=settings.text_model,
+                phone_features=settings.phone_features,
             )
             save_features(path, features)
         target = load_target(ex, dataset, settings.fps)
@@ -121,6 +129,7 @@ def to_tensors(batch: BatchInputs) -> tuple[torch.Tensor, ...]:
 
 
 def padded_targets(items: Sequence[Prepared]) -> torch.Tensor:
+    """B × T × D targets, zero-padded at the end; frames with no ground truth stay NaN (see ``frame_mask``)."""
     t = max(p.target.shape[0] for p in items)
     out = np.zeros((len(items), t, items[0].target.shape[1]), np.float32)
     for i, p in enumerate(items):
@@ -128,10 +137,19 @@ def padded_targets(items: Sequence[Prepared]) -> torch.Tensor:
     return torch.from_numpy(out)
 
 
+def frame_mask(target: torch.Tensor, lengths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B × T mask of the frames a loss counts, the target with NaN rows zeroed): inside each sequence, and
+    with ground truth (a tracked face's lost frames are NaN rows and count nowhere)."""
+    inside = torch.arange(target.shape[1]).unsqueeze(0) < lengths.unsqueeze(1)
+    known = torch.isfinite(target).all(dim=-1)
+    return (inside & known).to(target.dtype), torch.nan_to_num(target, nan=0.0)
+
+
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
     """Eq. 4 averaged over valid frames and output channels (the same minimiser, a scale-free loss)."""
-    mask = (torch.arange(pred.shape[1]).unsqueeze(0) < lengths.unsqueeze(1)).to(pred.dtype).unsqueeze(-1)
-    return ((pred - target) ** 2 * mask).sum() / (mask.sum() * pred.shape[-1])
+    mask, target = frame_mask(target, lengths)
+    mask = mask.unsqueeze(-1)
+    return ((pred - target) ** 2 * mask).sum() / (mask.sum().clamp_min(1.0) * pred.shape[-1])
 
 
 def lip_gap_direction_for(dataset: Dataset) -> torch.Tensor | None:
@@ -150,10 +168,49 @@ def lip_gap_loss(
     pred: torch.Tensor, target: torch.Tensor, lengths: torch.Tensor, direction: torch.Tensor
 ) -> torch.Tensor:
     """MSE of the (floored) lip opening over valid frames."""
-    mask = (torch.arange(pred.shape[1]).unsqueeze(0) < lengths.unsqueeze(1)).to(pred.dtype)
+    mask, target = frame_mask(target, lengths)
     gap_pred = torch.relu(pred @ direction)
     gap_target = torch.relu(target @ direction)
-    return (((gap_pred - gap_target) ** 2) * mask).sum() / mask.sum()
+    return (((gap_pred - gap_target) ** 2) * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+def warm_start(model: JointAudioTextModel, styles: Sequence[str], model_dir: Path) -> str:
+    """Copy a trained model's weights into ``model`` (see ``TrainSettings.init_from``); returns what was done.
+
+    Same-shaped tensors are copied, mel statistics included (the weights expect them). The text input may
+    have grown at its end (phone shares added): old columns are copied, new ones start at 0, so the warm model
+    begins as the old one. The style columns of the audio FC are matched by name; a new style starts as the
+    mean of the old ones.
+    """
+    from safetensors.torch import load_file
+
+    old_card = read_card(model_dir)
+    old = load_file(str(model_dir / "model.safetensors"))
+    new = model.state_dict()
+    copied, widened = 0, []
+    for name, tensor in new.items():
+        src = old.get(name)
+        if src is None:
+            continue
+        if src.shape == tensor.shape and name != "audio_encoder.fc.weight":
+            tensor.copy_(src)
+            copied += 1
+        elif name == "text_encoder.fc1.weight" and src.shape[0] == tensor.shape[0] and src.shape[1] < tensor.shape[1]:
+            tensor.zero_()
+            tensor[:, : src.shape[1]] = src
+            widened.append(name)
+    fc = new.get("audio_encoder.fc.weight")
+    if fc is not None and "audio_encoder.fc.weight" in old:
+        src, n_old = old["audio_encoder.fc.weight"], len(old_card.styles)
+        channels = src.shape[1] - n_old
+        if channels == fc.shape[1] - len(styles) and src.shape[0] == fc.shape[0]:
+            fc[:, :channels] = src[:, :channels]
+            mean = src[:, channels:].mean(dim=1)
+            for j, style in enumerate(styles):
+                i = old_card.styles.index(style) if style in old_card.styles else None
+                fc[:, channels + j] = src[:, channels + i] if i is not None else mean
+            copied += 1
+    return f"{copied} tensors copied, {len(widened)} widened ({', '.join(widened) or 'none'})"
 
 
 def evaluate_loss(model: JointAudioTextModel, items: Sequence[tuple[Prepared, np.ndarray]]) -> float:
@@ -163,9 +220,10 @@ def evaluate_loss(model: JointAudioTextModel, items: Sequence[tuple[Prepared, np
         for prepared, style in items:
             batch = collate([(prepared.features, style)])
             pred = model(*to_tensors(batch))
+            known = int(np.isfinite(prepared.target).all(axis=1).sum())
             loss = masked_mse(pred, padded_targets([prepared]), torch.from_numpy(batch.lengths))
-            total += float(loss) * prepared.target.shape[0]
-            frames += prepared.target.shape[0]
+            total += float(loss) * known
+            frames += known
     return total / max(frames, 1)
 
 
@@ -203,10 +261,12 @@ def train(
     val_examples = [e for name in settings.val_split.split(",") for e in dataset.split(name.strip())]
     styles = dataset.subjects("train")
     text_info = text_model_info(settings.text_model)
+    phone_dim = len(PHONES) if settings.phone_features else 0
     cfg = ModelConfig.from_dict(
         {
             **settings.model,
-            "text_dim": text_info.dim,
+            "text_dim": text_info.dim + phone_dim,
+            "phone_dim": phone_dim,
             "n_styles": len(styles),
             "output_dim": dataset.output_dim,
         }
@@ -217,6 +277,9 @@ def train(
 
     model = JointAudioTextModel(cfg)
     model.set_mel_statistics(*mel_statistics(train_items))
+    if settings.init_from:
+        copied = warm_start(model, styles, Path(settings.init_from))
+        log(f"warm start from {settings.init_from}: {copied}")
     optimiser = torch.optim.Adam(model.parameters(), lr=settings.lr)
     state = {"epoch": 0, "best_val": math.inf, "best_epoch": 0, "history": [], "seconds": 0.0}
     ckpt_path = out / CHECKPOINT_FILE
@@ -319,6 +382,8 @@ def training_summary(spec: str, settings: TrainSettings, train_items, val_items,
         "lr": settings.lr,
         "batch_size": settings.batch_size,
         "lip_gap_weight": settings.lip_gap_weight,
+        "phone_features": settings.phone_features,
+        "init_from": settings.init_from,
         "seed": settings.seed,
         "history": state["history"],
     }

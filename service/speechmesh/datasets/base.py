@@ -139,6 +139,9 @@ def read_npy_shape(path: Path) -> tuple[int, ...]:
 def load_target(example: Example, dataset: Dataset, fps: float) -> np.ndarray:
     """The example's target as T × D float32 at ``fps`` (T = round(duration of the target × fps)).
 
+    Rows of NaN mark frames with no ground truth (a face the tracker lost); they stay NaN here, and so do the
+    resampled frames that blend them, so that losses and metrics can leave them out.
+
     For datasets whose files hold absolute vertices (faceformer), the result is vertices − the subject's template,
     i.e. vertex offsets, so both output spaces come back as what a model predicts.
     """
@@ -170,8 +173,12 @@ def load_target(example: Example, dataset: Dataset, fps: float) -> np.ndarray:
                 "add it to the dataset's templates."
             )
         x = x - np.asarray(template, dtype=np.float64).reshape(1, -1)
-    if not np.isfinite(x).all():
-        raise DatasetError(f"target file {example.target_path} contains NaN or infinite values.")
+    lost = np.isnan(x).all(axis=1)  # frames without a tracked face: kept as NaN rows, left out of every loss
+    if np.isinf(x).any() or np.isnan(x[~lost]).any():
+        raise DatasetError(
+            f"target file {example.target_path} contains infinite values or rows that are only partly NaN; "
+            "a frame without a face is a row of NaN, every other value must be finite."
+        )
     n_out = n_frames_at(x.shape[0], example.target_fps, fps)
     return resample_frames(x, example.target_fps, fps, n_out).astype(np.float32)
 

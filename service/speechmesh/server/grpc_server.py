@@ -440,7 +440,8 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
                 raise StreamConfigError("this model predicts vertex offsets, not blendshape weights; send content "
                                         "OFFSETS or VERTICES.")  # fmt: skip
             names = list(card.basis_names) if card.output_space == "weights" else []
-            track = WordTrack(fps, card.text_model, card.config.text_dim)
+            track = WordTrack(fps, card.text_model, card.config.text_dim - card.config.phone_dim,
+                              phone_features=card.config.phone_dim > 0)  # fmt: skip
             params = StreamParams(fps, lookahead, left_context=1.0, min_hop=0.08, max_seconds=s.max_audio_seconds)
         else:
             from ..face.arkit import ARKIT_BLENDSHAPES
