@@ -126,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--teacher-style", default="neutral", help="a style learned only from the teacher")
     p.add_argument("--limit", type=int, default=0, help="at most this many clips (0: all)")
     p.add_argument("--json", type=Path)
+    p.add_argument("--write", type=Path, help="replace the table's section in this Markdown file (docs/benchmarks.md)")
     args = p.parse_args(argv)
 
     dataset = load_dataset(f"manifest:{args.dataset}")
@@ -199,8 +200,42 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2) + "\n")
+    if args.write:
+        from rest_common import machine, write_section
+
+        write_section(
+            args.write, SECTION, table(report, machine(), " ".join(["benchmarks/human_motion.py", *argv_or_sys(argv)]))
+        )
     print(json.dumps({k: v for k, v in report.items() if k != "per_clip"}, indent=2))
     return 0
+
+
+SECTION = "Real face motion: lip opening against a real speaker"
+
+
+def argv_or_sys(argv: list[str] | None) -> list[str]:
+    return list(argv) if argv is not None else sys.argv[1:]
+
+
+def table(report: dict, machine: str, command: str) -> str:
+    """The Markdown section for docs/benchmarks.md, from a report."""
+    lines = [
+        f"## {SECTION}", "",
+        f"{report['clips']} held-out clips ({report['audio_seconds']} s) of `{report['dataset']}` (split "
+        f"`{report['split']}`, never trained on): each system's lip opening on the default head against the speaker's "
+        "tracked inner-lip opening, over speaking frames. `r`: Pearson r at lag 0; best r within ±2 frames and its lag "
+        "(negative: the system moves earlier than the speaker); bilabial: of the "
+        f"{next(iter(report['summary'].values()))['bilabials_human_shut']} P/B/M phones where the speaker's lips shut, "
+        f"the share where the system's shut too. Real-face style `{report['real_face_style']}`, teacher style "
+        f"`{report['teacher_style']}`; the ridge baseline is fitted on {report['ridge_train_clips']} training clips; "
+        f"targets are `{report['target_method']}` in the dataset. Machine: {machine}. Command: `{command}`; "
+        "results: `docs/results/human_motion.json`.", "",
+        "| system | r (lag 0) | best r | lag | bilabial |", "| --- | ---: | ---: | ---: | ---: |",
+    ]  # fmt: skip
+    for name, s in report["summary"].items():
+        bilabial = "–" if name == "loudness" else f"{s['bilabial']:.3f}"
+        lines.append(f"| {name} | {s['r']:.3f} | {s['best_r']:.3f} | {s['best_lag']:+d} | {bilabial} |")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

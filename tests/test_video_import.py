@@ -210,3 +210,24 @@ def test_landmark_solve_recovers_known_weights():
     assert err.mean() < 0.03, err.mean(0)
     gap_true, gap_solved = lip_gap(truth, template), lip_gap(solved, template)
     assert np.abs(gap_true - gap_solved).max() < 0.1 * gap_true.max()
+
+
+def test_targets_solve_onto_a_third_party_avatar(tmp_path):
+    """--template AVATAR.glb: the ICT FaceKit rig (53 shapes, its own mesh) gets targets in its own shape order
+    whose lip opening follows the speaker's."""
+    from speechmesh.face.avatars import load_gltf
+    from test_face_avatars import ICT, write_glb
+
+    data = np.load(ICT)
+    names = [str(n) for n in data["names"]]
+    avatar = tmp_path / "ict.glb"
+    write_glb(avatar, data["neutral"].astype(np.float32) * 0.01, data["triangles"].astype(np.int64),
+              data["deltas"].astype(np.float32) * 0.01, names)  # fmt: skip
+    out = tmp_path / "out"
+    run_cli("import-video", str(grid_clip(CLIPS[0])), "--out", str(out), "--subject", "s1", "--template", str(avatar))
+    dataset = load_dataset(f"manifest:{out}")
+    assert dataset.basis_names == names and dataset.output_dim == len(names)
+    target = load_target(dataset.examples[0], dataset, 25.0)
+    human = np.load(next((out / "opening").glob("*.npy")))
+    gap = lip_gap(target, load_gltf(avatar), names)
+    assert np.corrcoef(gap, human)[0, 1] > 0.8

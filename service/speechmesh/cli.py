@@ -19,7 +19,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                  "text_model": args.text_model, "fps": args.fps, "patience": args.patience,
                  "model_id": args.model_id, "val_split": args.val_split, "threads": args.threads,
                  "lip_gap_weight": args.lip_gap_weight, "init_from": args.init_from,
-                 "phone_features": True if args.phone_features else None}  # fmt: skip
+                 "phone_features": True if args.phone_features else None,
+                 "closure_weight": args.closure_weight}  # fmt: skip
     if args.config:
         settings = TrainSettings.from_file(args.config, **overrides)
     else:
@@ -193,6 +194,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="give the text branch each frame's phones too (identity and timing), not only word vectors",
     )
     p.add_argument("--init-from", help="warm start from this model directory's weights")
+    p.add_argument(
+        "--closure-weight",
+        type=float,
+        help="extra weight of the lip-gap loss on P/B/M frames (a frame counts 1 + W times; default 0)",
+    )
     p.add_argument("--out", required=True, help="model directory to write (resumes when it holds a checkpoint)")
     p.add_argument("--epochs", type=int)
     p.add_argument("--config", help="JSON training settings (fields of TrainSettings; 'model' for architecture)")

@@ -193,7 +193,7 @@ class Pipeline:
         closed = 0
         if space == "weights":
             weights = np.clip(output, 0.0, 1.0).astype(np.float32)
-            if request.backend == "model" and self.settings.close_bilabials and features.phones:
+            if request.backend == "model" and self.settings.close_bilabials:
                 from .teacher.constraints import close_lips_at_bilabials
 
                 weights, closed = close_lips_at_bilabials(weights, names, features.phones, prepared.audio.duration, fps)

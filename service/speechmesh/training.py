@@ -54,6 +54,9 @@ class TrainSettings:
     # Append each frame's phone shares (text_features.PHONES) to the word vectors: the phones' identity and
     # timing, which 16-frame-smoothed word vectors do not carry (a model needs them to time its own closures).
     phone_features: bool = False
+    # Extra weight of the lip-gap loss on the frames of P, B and M: a frame a bilabial covers counts
+    # 1 + closure_weight times (by the share it covers), because those 2–3 frames are where lips must meet.
+    closure_weight: float = 0.0
     # Start from this model directory's weights (warm start): layers of the same shape are copied, new
     # text-input columns start at zero, and a new style starts as the mean of the old ones.
     init_from: str | None = None
@@ -165,13 +168,35 @@ def lip_gap_direction_for(dataset: Dataset) -> torch.Tensor | None:
 
 
 def lip_gap_loss(
-    pred: torch.Tensor, target: torch.Tensor, lengths: torch.Tensor, direction: torch.Tensor
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    lengths: torch.Tensor,
+    direction: torch.Tensor,
+    frame_weights: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """MSE of the (floored) lip opening over valid frames."""
+    """MSE of the (floored) lip opening over valid frames; ``frame_weights`` (B × T) weigh some frames more."""
     mask, target = frame_mask(target, lengths)
     gap_pred = torch.relu(pred @ direction)
     gap_target = torch.relu(target @ direction)
-    return (((gap_pred - gap_target) ** 2) * mask).sum() / mask.sum().clamp_min(1.0)
+    weighted = mask if frame_weights is None else mask * frame_weights
+    return (((gap_pred - gap_target) ** 2) * weighted).sum() / mask.sum().clamp_min(1.0)
+
+
+def bilabial_shares(item: Prepared, fps: float) -> np.ndarray:
+    """(T,) the share of each frame of a clip that a P, B or M phone covers."""
+    from .lipsync_metrics import BILABIALS
+    from .text_features import PHONES, phone_frame_features
+
+    columns = [PHONES.index(p) for p in sorted(BILABIALS)]
+    return phone_frame_features(item.features.phones, item.target.shape[0], fps)[:, columns].sum(axis=1)
+
+
+def closure_weights(shares: Sequence[np.ndarray], weight: float) -> torch.Tensor:
+    """B × T: 1 + ``weight`` × each frame's bilabial share (``bilabial_shares``; see ``closure_weight``)."""
+    out = np.ones((len(shares), max(len(s) for s in shares)), np.float32)
+    for i, s in enumerate(shares):
+        out[i, : len(s)] += weight * s
+    return torch.from_numpy(out)
 
 
 def warm_start(model: JointAudioTextModel, styles: Sequence[str], model_dir: Path) -> str:
@@ -291,6 +316,7 @@ def train(
         torch.set_rng_state(ckpt["torch_rng"])
         log(f"resumed from {ckpt_path} after epoch {state['epoch']}")
     gap_direction = lip_gap_direction_for(dataset) if settings.lip_gap_weight > 0 else None
+    shares = [bilabial_shares(p, settings.fps) for p, _ in train_items] if settings.closure_weight else None
     rng = np.random.default_rng(settings.seed)
     for _ in range(state["epoch"]):
         rng.permutation(len(train_items))  # replay the shuffles of the epochs already done
@@ -332,7 +358,8 @@ def train(
             lengths = torch.from_numpy(batch.lengths)
             loss = masked_mse(pred, target, lengths)
             if gap_direction is not None:
-                loss = loss + settings.lip_gap_weight * lip_gap_loss(pred, target, lengths, gap_direction)
+                weights = closure_weights([shares[i] for i in idx], settings.closure_weight) if shares else None
+                loss = loss + settings.lip_gap_weight * lip_gap_loss(pred, target, lengths, gap_direction, weights)
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
@@ -383,6 +410,7 @@ def training_summary(spec: str, settings: TrainSettings, train_items, val_items,
         "batch_size": settings.batch_size,
         "lip_gap_weight": settings.lip_gap_weight,
         "phone_features": settings.phone_features,
+        "closure_weight": settings.closure_weight,
         "init_from": settings.init_from,
         "seed": settings.seed,
         "history": state["history"],

@@ -579,7 +579,7 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
             if card.output_space != "weights":
                 return output
             weights = np.clip(output, 0.0, 1.0)
-            if self.pipeline.settings.close_bilabials and window.phones:  # as offline, from the words' phones
+            if self.pipeline.settings.close_bilabials:  # as offline, from the words' phones (if any)
                 fps = st.state.p.fps
                 weights, _ = close_lips_at_bilabials(weights, list(card.basis_names), window.phones,
                                                      (window.stop - window.start) / fps, fps)  # fmt: skip

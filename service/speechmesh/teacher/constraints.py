@@ -29,16 +29,19 @@ def close_lips_at_bilabials(
 ) -> tuple[np.ndarray, int]:
     """``weights`` (T × K, ARKit-named columns) with the lips shut over every bilabial; and how many it closed.
 
-    Weights without ``jawOpen`` and ``mouthClose`` columns (another rig) come back unchanged.
+    Everywhere, mouthClose is held to at most jawOpen: ARKit's mouthClose closes the lips of an open jaw, and
+    more than the jaw opens would push them through each other (a network trained on tracked faces can ask for
+    it). Weights without ``jawOpen`` and ``mouthClose`` columns (another rig) come back unchanged.
     """
     index = {n: i for i, n in enumerate(names)}
-    if "jawOpen" not in index or "mouthClose" not in index or not phones:
-        return weights, 0
-    segments = build_segments(phones, duration)
-    closure = bilabial_track(segments, frame_times(len(weights), fps), fps)
-    if not closure.any():
+    if "jawOpen" not in index or "mouthClose" not in index:
         return weights, 0
     out = weights.copy()
+    out[:, index["mouthClose"]] = np.minimum(out[:, index["mouthClose"]], out[:, index["jawOpen"]])
+    segments = build_segments(phones, duration) if phones else []
+    closure = bilabial_track(segments, frame_times(len(weights), fps), fps) if segments else None
+    if closure is None or not closure.any():
+        return out.astype(weights.dtype, copy=False), 0
     jaw = out[:, index["jawOpen"]]
     close = out[:, index["mouthClose"]]
     out[:, index["mouthClose"]] = np.minimum(np.maximum(close, closure * jaw), jaw)  # never through each other

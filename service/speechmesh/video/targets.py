@@ -110,14 +110,23 @@ def landmark_solve(
     rest: np.ndarray,
     template: Template,
     correspondence: Correspondence | None = None,
-    depth_weight: float = 0.3,
+    depth_weight: float = 0.1,
+    inner_lip_weight: int = 5,
     ridge: float = 1e-3,
 ) -> np.ndarray:
-    """T × K weights (the template's basis order) from pose-free landmarks (T × 478 × 3); NaN rows stay NaN."""
+    """T × K weights (the template's basis order) from pose-free landmarks (T × 478 × 3); NaN rows stay NaN.
+
+    ``depth_weight`` scales the residual along the camera axis (a monocular tracker's weakest); the inner-lip
+    points count ``inner_lip_weight`` times, so that the lips meet in the targets wherever they meet in the
+    video (with equal weights the fit trades a little lip contact for the cheeks and chin, and far fewer
+    bilabials shut in the targets than in the video).
+    """
     corr = correspondence or build_correspondence(rest, template)
-    disp = (aligned[:, corr.points] - rest[corr.points]) * corr.scale  # T × N × 3, template units
+    inner = np.flatnonzero(np.isin(corr.points, LIP_INNER_UPPER + LIP_INNER_LOWER))
+    rows = np.concatenate([np.arange(len(corr.points)), *([inner] * (inner_lip_weight - 1))])
+    disp = (aligned[:, corr.points[rows]] - rest[corr.points[rows]]) * corr.scale  # T × N × 3, template units
     disp = disp @ corr.rotation.T
-    fitter = BasisFitter(template, corr.vertices, axis_weights=(1.0, 1.0, depth_weight), ridge=ridge)
+    fitter = BasisFitter(template, corr.vertices[rows], axis_weights=(1.0, 1.0, depth_weight), ridge=ridge)
     ok = np.isfinite(disp).all(axis=(1, 2))
     out = np.full((len(aligned), fitter.k), np.nan, dtype=np.float32)
     if ok.any():
@@ -125,14 +134,15 @@ def landmark_solve(
     return out
 
 
-def blendshape_scores(scores: np.ndarray, names: Sequence[str], basis_names: Sequence[str]) -> np.ndarray:
-    """MediaPipe's scores (T × len(names)) in the template's basis order; shapes MediaPipe lacks are 0."""
+def reorder_columns(values: np.ndarray, names: Sequence[str], wanted: Sequence[str]) -> np.ndarray:
+    """T × len(names) columns → T × len(wanted) by name (0 where ``names`` lacks one); a row with any NaN (a
+    lost face) becomes all NaN."""
     column = {n: i for i, n in enumerate(names)}
-    out = np.zeros((len(scores), len(basis_names)), dtype=np.float64)
-    for k, name in enumerate(basis_names):
+    out = np.zeros((len(values), len(wanted)), dtype=np.float64)
+    for k, name in enumerate(wanted):
         if name in column:
-            out[:, k] = scores[:, column[name]]
-    out[~np.isfinite(scores).all(axis=1)] = np.nan
+            out[:, k] = values[:, column[name]]
+    out[~np.isfinite(values).all(axis=1)] = np.nan
     return out
 
 
@@ -172,7 +182,7 @@ def blendshape_targets(
     ``rest_frames``, the frames with the lips together; MediaPipe reads a squint or a dimple into many rest
     faces) and is stretched back to [0, 1]; then the lip channels get their landmark-calibrated gains.
     """
-    w = blendshape_scores(scores, score_names, template.basis_names)
+    w = reorder_columns(scores, score_names, template.basis_names)  # MediaPipe's names are ARKit's
     if rest_frames is not None and rest_frames.any():
         baseline = np.nanmedian(w[rest_frames], axis=0)
         baseline = np.where(np.isfinite(baseline), np.clip(baseline, 0.0, 0.9), 0.0)
@@ -187,10 +197,4 @@ def eye_corner_distance(rest: np.ndarray) -> float:
 
 def to_arkit(weights: np.ndarray, basis_names: Sequence[str]) -> np.ndarray:
     """Template-order weights → the 52 ARKit columns speechmesh's datasets use (0 where the template lacks one)."""
-    column = {n: i for i, n in enumerate(basis_names)}
-    out = np.zeros((len(weights), len(ARKIT_BLENDSHAPES)), dtype=np.float32)
-    for k, name in enumerate(ARKIT_BLENDSHAPES):
-        if name in column:
-            out[:, k] = weights[:, column[name]]
-    out[~np.isfinite(weights).all(axis=1)] = np.nan
-    return out
+    return reorder_columns(weights, basis_names, ARKIT_BLENDSHAPES).astype(np.float32)

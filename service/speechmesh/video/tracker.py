@@ -109,12 +109,13 @@ class Track:
 class FaceTracker:
     """One MediaPipe Face Landmarker in VIDEO mode; make one per video (timestamps must increase)."""
 
-    def __init__(self, model_path: Path, min_confidence: float = 0.5) -> None:
+    def __init__(self, model_path: Path, min_confidence: float = 0.5, threads: int = 1) -> None:
+        """``threads``: CPU threads for the models (1: the most work per core; import clips in parallel instead)."""
         from mediapipe.tasks.python import vision
         from mediapipe.tasks.python.core.base_options import BaseOptions
 
         options = vision.FaceLandmarkerOptions(
-            base_options=BaseOptions(model_asset_path=str(model_path)),
+            base_options=BaseOptions(model_asset_path=str(model_path), cpu_num_threads=threads),
             running_mode=vision.RunningMode.VIDEO,
             num_faces=1,
             min_face_detection_confidence=min_confidence,
@@ -149,13 +150,14 @@ class FaceTracker:
         width = height = 0
         for t, rgb in frames:
             height, width = rgb.shape[:2]
+            scale = np.array([width, height, width], np.float32)
             ms = max(int(round(t * 1000)), self._last_ms + 1)  # VIDEO mode needs strictly increasing times
             self._last_ms = ms
             result = self._landmarker.detect_for_video(mp.Image(image_format=mp.ImageFormat.SRGB, data=rgb), ms)
             times.append(t)
             if result.face_landmarks:
                 pts = result.face_landmarks[0]
-                lms.append(np.array([(p.x * width, p.y * height, p.z * width) for p in pts], np.float32))
+                lms.append(np.array([(p.x, p.y, p.z) for p in pts], np.float32) * scale)
                 cats = result.face_blendshapes[0]
                 if not names:
                     names = [c.category_name for c in cats]

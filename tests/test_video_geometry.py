@@ -1,0 +1,104 @@
+"""The pure parts of real-face import and its metrics: resampling with lost frames, phone shares, lagged r."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from speechmesh.lipsync_metrics import bilabial_agreement, lagged_correlation, shut_at_bilabials
+from speechmesh.text_features import PHONES, phone_frame_features
+from speechmesh.video.geometry import lip_opening, remove_head_pose, resample_to_frames, similarity
+from speechmesh.words import Phone
+
+
+def test_resampling_at_the_same_rate_is_the_identity():
+    times = np.arange(10) / 25.0
+    values = np.random.default_rng(0).normal(size=(10, 3))
+    out, ok = resample_to_frames(times, values, np.ones(10, bool), 25.0, 25.0, 10)
+    assert ok.all() and np.allclose(out, values)
+
+
+@pytest.mark.parametrize("src_fps", [30.0, 30000 / 1001, 60.0])
+def test_resampling_follows_a_signal_across_rates(src_fps):
+    duration = 2.0
+    times = np.arange(round(duration * src_fps)) / src_fps
+    signal = lambda t: np.sin(2 * np.pi * 1.3 * t)  # noqa: E731
+    values = signal(times + 0.5 / src_fps)[:, None]  # a frame stands for its interval's centre
+    out, ok = resample_to_frames(times, values, np.ones(len(times), bool), src_fps, 25.0, 50)
+    centres = (np.arange(50) + 0.5) / 25.0
+    assert ok.all() and np.abs(out[:, 0] - signal(centres)).max() < 0.02
+
+
+def test_a_lost_frame_is_never_interpolated_over():
+    times = np.arange(60) / 60.0
+    valid = np.ones(60, bool)
+    valid[20] = False
+    values = np.arange(60, dtype=float)[:, None]
+    out, ok = resample_to_frames(times, values, valid, 60.0, 25.0, 25)
+    centres = (np.arange(25) + 0.5) / 25.0
+    blends_20 = np.abs(centres - (20 + 0.5) / 60.0) < 1 / 60.0
+    assert not ok[blends_20].any() and ok[~blends_20].all() and np.isnan(out[~ok]).all()
+
+
+def test_head_pose_is_removed_and_the_opening_is_scale_free():
+    rng = np.random.default_rng(1)
+    face = rng.normal(size=(478, 3)) * 50
+    frames = []
+    for k in range(5):
+        angle = 0.1 * k
+        rot = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
+        frames.append((1 + 0.2 * k) * face @ rot.T + [10 * k, -5 * k, 3 * k])
+    frames = np.array(frames)
+    aligned = remove_head_pose(frames, np.ones(5, bool))
+    assert np.abs(aligned - aligned[0]).max() < 1e-6  # a rigidly moving face is one face
+    assert np.allclose(lip_opening(frames), lip_opening(frames[:1]))
+    s, r, t = similarity(face, 2 * face + 1)
+    assert s == pytest.approx(2) and np.allclose(r, np.eye(3)) and np.allclose(t, 1)
+
+
+def test_phone_shares_cover_each_frame_in_proportion():
+    phones = [Phone("B", 0.10, 0.13), Phone("AH0", 0.13, 0.30), Phone("SIL", 0.3, 0.5)]
+    shares = phone_frame_features(phones, 10, 25.0)
+    b, ah = PHONES.index("B"), PHONES.index("AH")
+    assert shares.shape == (10, len(PHONES))
+    assert shares[2, b] == pytest.approx(0.5) and shares[3, b] == pytest.approx(0.25)  # 20 ms of [80, 120) ms
+    assert shares[3, ah] == pytest.approx(0.75) and shares[4, ah] == pytest.approx(1.0) and shares[2, ah] == 0
+    assert shares[8:].sum() == 0  # silence and unknown labels are zero
+
+
+def test_lagged_correlation_finds_the_shift():
+    rng = np.random.default_rng(2)
+    human = np.convolve(rng.normal(size=200), np.ones(5) / 5, mode="same")
+    system = np.roll(human, 2)  # moves two frames later
+    mask = np.ones(200, bool)
+    rs = {lag: lagged_correlation(system, human, mask, lag) for lag in range(-2, 3)}
+    assert max(rs, key=rs.get) == 2 and rs[2] == pytest.approx(1.0, abs=1e-6)
+    human_lost = human.copy()
+    human_lost[50:60] = np.nan
+    assert np.isfinite(lagged_correlation(system, human_lost, mask, 2))
+
+
+def test_bilabial_agreement_counts_only_where_the_human_shuts():
+    gap = np.full(20, 1.0)
+    gap[5] = 0.0  # shut over the first B only
+    phones = [Phone("B", 0.2, 0.24), Phone("M", 0.6, 0.64), Phone("AA", 0.3, 0.5)]
+    speaking = np.ones(20, bool)
+    shut = shut_at_bilabials(gap, phones, 25.0, speaking)
+    assert shut.tolist() == [True, False]
+    assert bilabial_agreement(np.array([True, False]), np.array([True, True])) == (0.5, 2)
+    nan_gap = gap.copy()
+    nan_gap[4:7] = np.nan  # a lost face never counts as shut
+    assert shut_at_bilabials(nan_gap, phones, 25.0, speaking).tolist() == [False, False]
+
+
+def test_serving_never_imports_the_video_extra():
+    """MediaPipe and speechmesh.video are for import-video only: the servers and the CLI's animate path don't load them."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; import speechmesh.server.app, speechmesh.server.grpc_server, speechmesh.pipeline, speechmesh.cli; "
+        "print(sorted(m for m in sys.modules if m.startswith(('mediapipe', 'speechmesh.video', 'cv2'))))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
