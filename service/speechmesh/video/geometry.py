@@ -32,14 +32,20 @@ def to_face_axes(landmarks: np.ndarray) -> np.ndarray:
 
 def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """Scale s, rotation R and translation t minimising ‖s R src + t − dst‖ (Umeyama 1991); N × D points."""
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    a, b = src - mu_s, dst - mu_d
-    u, sigma, vt = np.linalg.svd(b.T @ a)
-    d = np.ones(len(sigma))
-    d[-1] = np.sign(np.linalg.det(u @ vt)) or 1.0
-    rot = u @ np.diag(d) @ vt
-    scale = float((sigma * d).sum() / max((a**2).sum(), 1e-30))
-    return scale, rot, mu_d - scale * rot @ mu_s
+    scale, rot, trans = similarities(src[None], dst)
+    return float(scale[0]), rot[0], trans[0]
+
+
+def similarities(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``similarity`` for T point sets at once: src T × N × D onto one dst N × D → (T,), T × D × D, T × D."""
+    mu_s, mu_d = src.mean(axis=1), dst.mean(axis=0)
+    a, b = src - mu_s[:, None], dst - mu_d
+    u, sigma, vt = np.linalg.svd(np.einsum("nd,tne->tde", b, a))
+    d = np.ones_like(sigma)
+    d[:, -1] = np.where(np.linalg.det(u @ vt) < 0, -1.0, 1.0)
+    rot = u @ (d[:, :, None] * vt)
+    scale = (sigma * d).sum(axis=1) / np.maximum((a**2).sum(axis=(1, 2)), 1e-30)
+    return scale, rot, mu_d - scale[:, None] * np.einsum("tde,te->td", rot, mu_s)
 
 
 def remove_head_pose(landmarks: np.ndarray, valid: np.ndarray, iterations: int = 2) -> np.ndarray:
@@ -57,9 +63,8 @@ def remove_head_pose(landmarks: np.ndarray, valid: np.ndarray, iterations: int =
     ref = face[idx[0]]
     ref = (ref - ref[stable].mean(0)) / np.linalg.norm(ref[EYE_OUTER_RIGHT] - ref[EYE_OUTER_LEFT])
     for _ in range(iterations):
-        for t in idx:
-            s, rot, trans = similarity(face[t, stable], ref[stable])
-            out[t] = s * face[t] @ rot.T + trans
+        s, rot, trans = similarities(face[idx][:, stable], ref[stable])
+        out[idx] = s[:, None, None] * np.einsum("tnd,ted->tne", face[idx], rot) + trans[:, None]
         ref = np.nanmean(out[idx], axis=0)
         ref = (ref - ref[stable].mean(0)) / np.linalg.norm(ref[EYE_OUTER_RIGHT] - ref[EYE_OUTER_LEFT])
     return out

@@ -170,10 +170,12 @@ def track_clip(video: Path, audio_out: Path, track_out: Path, model: Path, on_fr
 
 def clip_targets(
     track: Track, rest: np.ndarray, template: Template, corr: targets.Correspondence, method: str, n_out: int,
-    fps: float, rest_cut: float,
+    fps: float, rest_cut: float, aligned: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """(targets n_out × K in the template's order, tracked opening n_out), NaN where the face was lost."""
-    aligned = geometry.remove_head_pose(track.landmarks, track.valid)
+    """(targets n_out × K in the template's order, tracked opening n_out), NaN where the face was lost;
+    ``aligned``: the track's pose-free landmarks when already computed."""
+    if aligned is None:
+        aligned = geometry.remove_head_pose(track.landmarks, track.valid)
     opening = geometry.lip_opening(track.landmarks)
     if method == "landmarks":
         weights = targets.landmark_solve(aligned, rest, template, corr)
@@ -232,10 +234,9 @@ def import_videos(inputs: Sequence[str | Path], settings: ImportSettings, log=pr
         raise VideoError(f"none of the {len(videos)} video(s) could be imported: {summary.refused}")
 
     # 2. the subject's rest face and its match to the template, from every tracked clip
-    aligned_all, opening_all = [], []
-    for _, track in tracks.values():
-        aligned_all.append(geometry.remove_head_pose(track.landmarks, track.valid))
-        opening_all.append(geometry.lip_opening(track.landmarks))
+    aligned_by_clip = {cid: geometry.remove_head_pose(t.landmarks, t.valid) for cid, (_, t) in tracks.items()}
+    aligned_all = list(aligned_by_clip.values())
+    opening_all = [geometry.lip_opening(t.landmarks) for _, t in tracks.values()]
     opening_cat = np.concatenate(opening_all)
     rest = geometry.rest_face(np.concatenate(aligned_all), opening_cat)
     corr = targets.build_correspondence(rest, template)
@@ -248,7 +249,8 @@ def import_videos(inputs: Sequence[str | Path], settings: ImportSettings, log=pr
     for index, (cid, (video, track)) in enumerate(sorted(tracks.items())):
         audio_path = out / "audio" / f"{cid}.wav"
         n_out = max(1, round(sf.info(str(audio_path)).duration * settings.fps))
-        weights, opening = clip_targets(track, rest, template, corr, settings.method, n_out, settings.fps, rest_cut)
+        weights, opening = clip_targets(track, rest, template, corr, settings.method, n_out, settings.fps, rest_cut,
+                                        aligned_by_clip[cid])  # fmt: skip
         if settings.template == "default":
             weights = targets.to_arkit(weights, template.basis_names)
         np.save(out / "targets" / f"{cid}.npy", weights)
