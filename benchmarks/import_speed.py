@@ -29,6 +29,20 @@ def cpu() -> float:
     return u.ru_utime + u.ru_stime
 
 
+def tracker_only(videos: list[Path]) -> float:
+    """CPU ms per frame of MediaPipe alone (``FaceTracker.track`` on frames decoded beforehand)."""
+    from speechmesh.video.decode import iter_frames
+    from speechmesh.video.tracker import FaceTracker, resolve_model
+
+    clips = [list(iter_frames(v)) for v in videos]
+    model = resolve_model()
+    c0, n = cpu(), 0
+    for frames in clips:
+        with FaceTracker(model) as tracker:
+            n += tracker.track(frames, 25.0).n_frames
+    return 1000 * (cpu() - c0) / n
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--clips", type=int, default=40)
@@ -48,9 +62,11 @@ def main(argv: list[str] | None = None) -> int:
         summary = import_videos(videos, settings, log=lambda m: print(m, file=sys.stderr))
         cpu_s, wall_s = cpu() - c0, time.perf_counter() - t0
     frames = summary.frames_tracked + summary.frames_lost
+    tracker_ms = tracker_only(videos[:10])
     result = {
         "clips": summary.clips, "frames": frames, "frame_size": "360x288",
         "cpu_ms_per_frame": round(1000 * cpu_s / frames, 2), "wall_ms_per_frame": round(1000 * wall_s / frames, 2),
+        "tracker_only_cpu_ms_per_frame": round(tracker_ms, 2),
         "target_ms_per_frame": 25.0, "cores": 1, "machine": f"{os.cpu_count()} CPUs, {platform.processor() or 'x86_64'}",
         "command": "benchmarks/import_speed.py --clips " + str(args.clips),
     }  # fmt: skip
@@ -66,8 +82,10 @@ def main(argv: list[str] | None = None) -> int:
             "process pinned to one core: decoding, audio, MediaPipe Face Landmarker (one thread), head-pose removal "
             f"and the landmark solve. Machine: {machine()}. Command: `{result['command']}`; results: "
             "`docs/results/import_speed.json`.", "",
-            "| CPU per frame | wall per frame | target |", "| ---: | ---: | ---: |",
-            f"| {result['cpu_ms_per_frame']:.1f} ms | {result['wall_ms_per_frame']:.1f} ms | ≤ 25 ms |", "",
+            "| CPU per frame | wall per frame | of which MediaPipe alone (CPU) | target |",
+            "| ---: | ---: | ---: | ---: |",
+            f"| {result['cpu_ms_per_frame']:.1f} ms | {result['wall_ms_per_frame']:.1f} ms | "
+            f"{result['tracker_only_cpu_ms_per_frame']:.1f} ms | ≤ 25 ms |", "",
         ]))  # fmt: skip
     print(json.dumps(result, indent=2))
     return 0

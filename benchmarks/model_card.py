@@ -42,7 +42,8 @@ def missed_targets(real: dict | None, system: str = "default") -> list[str]:
         if m:
             lines += [f"- {what} the real-speech target for {key.replace('_', ' ')}: {m[key]:.2f} against ≥ {goal}."
                       for key, goal in TARGETS.items() if m[key] < goal]  # fmt: skip
-    if f"{system}/raw" in real["summary"]:
+    raw = real["summary"].get(f"{system}/raw")
+    if raw and raw["bilabial_closure"] < TARGETS["bilabial_closure"]:
         lines.append("- Lips meet at P, B and M because the service shuts them over the *aligned* bilabials "
                      "(`teacher/constraints.py`); the network alone smooths most of these 2–3-frame closures away. "
                      "Without a transcript, with recognition off, there are no phones and no constraint.")  # fmt: skip
@@ -107,6 +108,10 @@ def human_motion_section(human: dict, card) -> list[str]:
         f"the `{human['teacher_style']}` style, learned only from the teacher; `v1` is the first default model",
         "(teacher-only, no real face); `ridge` a linear model from 5 mel frames fitted on "
         f"{human['ridge_train_clips']} training clips; `targets/…` the imported training targets themselves.",
+        *(["On this speaker's own voice the style barely matters: the network learned his lips from his voice, so a",
+           "teacher style follows him almost as closely as his own style does."]
+          if "default" in s and "default/teacher-style" in s
+          and abs(s["default"]["best_r"] - s["default/teacher-style"]["best_r"]) < 0.02 else []),
         "Targets: r ≥ 0.8 at the best lag (within ±1) in the real-face style; ≥ 0.55 in a teacher style; the raw",
         "network shuts ≥ 95 % of the bilabials the speaker shuts.",
         "",
@@ -138,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--results", type=Path, required=True)
     p.add_argument("--synth", type=Path, help="the synthetic corpus folder (for its summary)")
     p.add_argument("--real", type=Path, help="the pseudo-labelled real corpus folder (for its attribution)")
+    p.add_argument("--budget-note", default="", help="a sentence on the training budget (e.g. why it stopped)")
     args = p.parse_args(argv)
 
     card = read_card(args.model)
@@ -160,7 +166,8 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "The default model that `make run` serves: the joint audio-text network of Fan et al. 2022 (tensor fusion;",
         f"{card.config.output_dim} ARKit blendshape weights per frame at {card.fps:g} fps), "
-        f"with the bundled MiniLM text model ({card.config.text_dim}-d).",
+        f"with the bundled MiniLM text model ({card.config.text_dim - card.config.phone_dim}-d)"
+        + (f" and {card.config.phone_dim} phone shares per frame." if card.config.phone_dim else "."),
         "",
         "## What it was trained on — read this first",
         "",
@@ -184,7 +191,8 @@ def main(argv: list[str] | None = None) -> int:
         f"- Adam, learning rate {t.get('lr')}, batch {t.get('batch_size')}, MSE, seed {t.get('seed')}; modality dropout "
         f"{card.config.text_dropout} (the same model serves requests without a transcript).",
         f"- Budget: {t.get('epochs')} epochs of the paper's 100 in {fmt(t.get('seconds', 0) / 3600, 2)} h on one CPU core "
-        f"(2-core machine, shared); best validation loss {fmt(t.get('best_val_loss'), 6)} at epoch {t.get('best_epoch')}.",
+        f"(2-core machine, shared); best validation loss {fmt(t.get('best_val_loss'), 6)} at epoch {t.get('best_epoch')}."
+        + (f" {args.budget_note}" if args.budget_note else ""),
         "",
         "![Training curve](../../../../docs/images/training_curve.png)",
         "",
@@ -219,7 +227,8 @@ def main(argv: list[str] | None = None) -> int:
             "`/transcribed`: no transcript, words recognised by Whisper tiny.en and aligned (the metric still measures",
             "against the true transcript's alignment, so this one is not by construction); `/audio-only`: no words.",
             "Real-time factors are whole-pipeline seconds per audio second on the 2-core machine while other jobs",
-            "shared it (load average about 8): compare them with each other, not with docs/benchmarks.md.",
+            "shared it: compare them with each other, not with docs/benchmarks.md. `NAME[STYLE]` rows are the model in",
+            "one style; they reuse the served request's features, so their real-time factors count the model alone.",
             "",
             "| system | bilabial closure | pause closure | opening correlation | upper-face activity | real-time factor |",
             "| --- | ---: | ---: | ---: | ---: | ---: |",
