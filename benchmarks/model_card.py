@@ -108,10 +108,16 @@ def human_motion_section(human: dict, card) -> list[str]:
         f"the `{human['teacher_style']}` style, learned only from the teacher; `v1` is the first default model",
         "(teacher-only, no real face); `ridge` a linear model from 5 mel frames fitted on "
         f"{human['ridge_train_clips']} training clips; `targets/…` the imported training targets themselves.",
-        *(["On this speaker's own voice the style barely matters: the network learned his lips from his voice, so a",
-           "teacher style follows him almost as closely as his own style does."]
-          if "default" in s and "default/teacher-style" in s
-          and abs(s["default"]["best_r"] - s["default/teacher-style"]["best_r"]) < 0.02 else []),
+        *(
+            [
+                "On this speaker's own voice the style barely matters: the network learned his lips from his voice, so a",
+                "teacher style follows him almost as closely as his own style does.",
+            ]
+            if "default" in s
+            and "default/teacher-style" in s
+            and abs(s["default"]["best_r"] - s["default/teacher-style"]["best_r"]) < 0.02
+            else []
+        ),
         "Targets: r ≥ 0.8 at the best lag (within ±1) in the real-face style; ≥ 0.55 in a teacher style; the raw",
         "network shuts ≥ 95 % of the bilabials the speaker shuts.",
         "",
