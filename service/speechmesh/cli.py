@@ -67,8 +67,6 @@ def cmd_import_livelink(args: argparse.Namespace) -> int:
 
 def cmd_import_video(args: argparse.Namespace) -> int:
     """Talking-face videos → a manifest of real face motion (see speechmesh.video.importer)."""
-    import resource
-
     from .video.importer import ImportSettings, import_videos
 
     settings = ImportSettings(
@@ -79,13 +77,9 @@ def cmd_import_video(args: argparse.Namespace) -> int:
         fps=args.fps,
     )  # fmt: skip
     summary = import_videos(args.videos, settings, log=lambda m: print(m, file=sys.stderr))
-    usage = resource.getrusage(resource.RUSAGE_SELF)
-    frames = summary.frames_tracked + summary.frames_lost
-    out = summary.to_dict()
-    out["cpu_ms_per_frame"] = round(1000 * (usage.ru_utime + usage.ru_stime) / max(frames, 1), 2)
     print(f"imported {summary.clips} clips ({summary.seconds:.1f} s), {summary.frames_tracked} frames tracked, "
           f"{summary.frames_lost} lost, {len(summary.refused)} refused", file=sys.stderr)  # fmt: skip
-    print(json.dumps(out, indent=2))
+    print(json.dumps(summary.to_dict(), indent=2))
     return 0 if summary.clips else 2
 
 

@@ -17,7 +17,6 @@ from training and model selection), the one half-way between two test clips is `
 from __future__ import annotations
 
 import json
-import math
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -190,7 +189,9 @@ def clip_targets(
     return out[:, :-1].astype(np.float32), out[:, -1].astype(np.float32)
 
 
-def import_videos(inputs: Sequence[str | Path], settings: ImportSettings, log=print) -> ImportSummary:
+def import_videos(
+    inputs: Sequence[str | Path], settings: ImportSettings, log: Callable[[str], None] = print
+) -> ImportSummary:
     """Import every video (see the module doc); returns the summary, also written as import_summary.json."""
     from tqdm import tqdm
 
@@ -290,7 +291,3 @@ def import_videos(inputs: Sequence[str | Path], settings: ImportSettings, log=pr
     summary.manifest = str(manifest)
     (out / "import_summary.json").write_text(json.dumps(summary.to_dict(), indent=2) + "\n")
     return summary
-
-
-def seconds_per_frame(summary: ImportSummary, cpu_seconds: float) -> float:
-    return cpu_seconds / max(summary.frames_tracked + summary.frames_lost, 1) if math.isfinite(cpu_seconds) else 0.0
