@@ -79,25 +79,21 @@ def stack(mel: np.ndarray, context: int) -> np.ndarray:
 
 def target_methods(dataset, test) -> dict[str, dict[str, np.ndarray]]:
     """For each target method, each test clip's targets (ARKit columns) from its stored track."""
-    from speechmesh.video import geometry, targets
-    from speechmesh.video.importer import clip_targets
+    from speechmesh.video import targets
+    from speechmesh.video.importer import clip_targets, match_subject
     from speechmesh.video.tracker import Track
 
     root = dataset.root
     template = default_template()
-    train_tracks = [Track.load(root / "tracks" / f"{e.id}.npz") for e in dataset.split("train")]
-    aligned = np.concatenate([geometry.remove_head_pose(t.landmarks, t.valid) for t in train_tracks])
-    opening = np.concatenate([geometry.lip_opening(t.landmarks) for t in train_tracks])
-    rest = geometry.rest_face(aligned, opening)
-    corr = targets.build_correspondence(rest, template)
-    cut = float(np.nanquantile(opening, 0.1))
+    match = match_subject([Track.load(root / "tracks" / f"{e.id}.npz") for e in dataset.split("train")], template)
     out: dict[str, dict[str, np.ndarray]] = {}
     for method in targets.TARGET_METHODS:
         out[method] = {}
         for ex in test:
             track = Track.load(root / "tracks" / f"{ex.id}.npz")
             n = len(np.load(root / "opening" / f"{ex.id}.npy"))
-            w, _ = clip_targets(track, rest, template, corr, method, n, dataset_fps(dataset), cut)
+            w, _ = clip_targets(track, match.rest, template, match.correspondence, method, n, dataset_fps(dataset),
+                                match.rest_cut)  # fmt: skip
             out[method][ex.id] = targets.to_arkit(w, template.basis_names)
     return out
 

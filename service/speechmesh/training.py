@@ -185,7 +185,7 @@ def lip_gap_loss(
 def bilabial_shares(item: Prepared, fps: float) -> np.ndarray:
     """(T,) the share of each frame of a clip that a P, B or M phone covers."""
     from .lipsync_metrics import BILABIALS
-    from .text_features import PHONES, phone_frame_features
+    from .text_features import phone_frame_features
 
     columns = [PHONES.index(p) for p in sorted(BILABIALS)]
     return phone_frame_features(item.features.phones, item.target.shape[0], fps)[:, columns].sum(axis=1)

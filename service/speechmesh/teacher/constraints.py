@@ -44,7 +44,7 @@ def close_lips_at_bilabials(
         return out.astype(weights.dtype, copy=False), 0
     jaw = out[:, index["jawOpen"]]
     close = out[:, index["mouthClose"]]
-    out[:, index["mouthClose"]] = np.minimum(np.maximum(close, closure * jaw), jaw)  # never through each other
+    out[:, index["mouthClose"]] = np.maximum(close, closure * jaw)  # closure ≤ 1 and close ≤ jaw: never through
     for name in LIP_OPENERS:
         if name in index:
             out[:, index[name]] *= 1.0 - closure

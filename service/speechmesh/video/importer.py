@@ -36,6 +36,7 @@ from .tracker import BUNDLED_MODEL_SHA256, TRACKER_NAME, FaceTracker, Track, res
 AUDIO_RATE = 16000
 GRID_UNITS_PER_SECOND = 25000.0  # GRID .align files count 1/1000 of a 25 fps video frame
 SILENCE_TOKENS = frozenset({"sil", "sp", "<sil>", "sil>"})
+REST_SHARE = 0.1  # a subject's rest face: their frames in the smallest tenth of lip openings
 
 
 @dataclass
@@ -167,6 +168,26 @@ def track_clip(video: Path, audio_out: Path, track_out: Path, model: Path, on_fr
     return track
 
 
+@dataclass
+class SubjectMatch:
+    """A subject's rest face matched to a template, from all their tracked clips."""
+
+    rest: np.ndarray  # 478 × 3, pose-free (``geometry.rest_face``)
+    correspondence: targets.Correspondence
+    rest_cut: float  # lip openings at most this are rest frames (the smallest ``share``)
+    aligned: list[np.ndarray]  # each track's pose-free landmarks, in the order given
+
+
+def match_subject(tracks: Sequence[Track], template: Template, share: float = REST_SHARE) -> SubjectMatch:
+    """The rest face (frames in the smallest ``share`` of lip openings) and its correspondence to ``template``."""
+    aligned = [geometry.remove_head_pose(t.landmarks, t.valid) for t in tracks]
+    opening = np.concatenate([geometry.lip_opening(t.landmarks) for t in tracks])
+    rest = geometry.rest_face(np.concatenate(aligned), opening, share)
+    return SubjectMatch(
+        rest, targets.build_correspondence(rest, template), float(np.nanquantile(opening, share)), aligned
+    )
+
+
 def clip_targets(
     track: Track, rest: np.ndarray, template: Template, corr: targets.Correspondence, method: str, n_out: int,
     fps: float, rest_cut: float, aligned: np.ndarray | None = None,
@@ -235,13 +256,8 @@ def import_videos(
         raise VideoError(f"none of the {len(videos)} video(s) could be imported: {summary.refused}")
 
     # 2. the subject's rest face and its match to the template, from every tracked clip
-    aligned_by_clip = {cid: geometry.remove_head_pose(t.landmarks, t.valid) for cid, (_, t) in tracks.items()}
-    aligned_all = list(aligned_by_clip.values())
-    opening_all = [geometry.lip_opening(t.landmarks) for _, t in tracks.values()]
-    opening_cat = np.concatenate(opening_all)
-    rest = geometry.rest_face(np.concatenate(aligned_all), opening_cat)
-    corr = targets.build_correspondence(rest, template)
-    rest_cut = float(np.nanquantile(opening_cat, 0.1))
+    match = match_subject([t for _, t in tracks.values()], template)
+    aligned_by_clip = dict(zip(tracks, match.aligned, strict=True))
 
     # 3. targets at the model's frame rate, and the manifest
     import soundfile as sf
@@ -250,8 +266,8 @@ def import_videos(
     for index, (cid, (video, track)) in enumerate(sorted(tracks.items())):
         audio_path = out / "audio" / f"{cid}.wav"
         n_out = max(1, round(sf.info(str(audio_path)).duration * settings.fps))
-        weights, opening = clip_targets(track, rest, template, corr, settings.method, n_out, settings.fps, rest_cut,
-                                        aligned_by_clip[cid])  # fmt: skip
+        weights, opening = clip_targets(track, match.rest, template, match.correspondence, settings.method, n_out,
+                                        settings.fps, match.rest_cut, aligned_by_clip[cid])  # fmt: skip
         if settings.template == "default":
             weights = targets.to_arkit(weights, template.basis_names)
         np.save(out / "targets" / f"{cid}.npy", weights)
@@ -285,7 +301,7 @@ def import_videos(
         "template": "default" if settings.template == "default" else str(Path(settings.template).resolve()),
         "basis_names": list(ARKIT_BLENDSHAPES) if settings.template == "default" else list(template.basis_names),
         "target_method": settings.method, "tracker": TRACKER_NAME, "tracker_model_sha256": sha256_of(model),
-        "rest_face_share": 0.1, "split_every": settings.split_every,
+        "rest_face_share": REST_SHARE, "split_every": settings.split_every,
     }  # fmt: skip
     manifest = write_manifest(out, lines, info)
     summary.manifest = str(manifest)
