@@ -102,3 +102,39 @@ def test_serving_never_imports_the_video_extra():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_targets_take_whole_nan_rows_only(tmp_path):
+    """A lost frame is a row of NaN; a partly NaN row or an infinity is a broken file, named in the error."""
+    import soundfile as sf
+
+    from speechmesh.datasets import load_dataset, load_target, write_manifest
+    from speechmesh.errors import DatasetError
+
+    sf.write(tmp_path / "a.wav", np.zeros(16000, np.float32), 16000)
+    good = np.zeros((25, 52), np.float32)
+    good[3] = np.nan
+    np.save(tmp_path / "good.npy", good)
+    partial = good.copy()
+    partial[5, 7] = np.nan
+    np.save(tmp_path / "partial.npy", partial)
+    line = {"audio": "a.wav", "subject": "s", "split": "train", "fps": 25}
+    write_manifest(
+        tmp_path, [{**line, "id": "good", "target": "good.npy"}, {**line, "id": "bad", "target": "partial.npy"}]
+    )
+    dataset = load_dataset(f"manifest:{tmp_path}")
+    target = load_target(dataset.example("good"), dataset, 25.0)
+    assert np.isnan(target[3]).all() and np.isfinite(np.delete(target, 3, axis=0)).all()
+    with pytest.raises(DatasetError, match="partial.npy.*only partly NaN"):
+        load_target(dataset.example("bad"), dataset, 25.0)
+
+
+def test_transcripts_file_must_map_names(tmp_path):
+    from speechmesh.errors import VideoError
+    from speechmesh.video.importer import read_transcripts
+
+    (tmp_path / "t.json").write_text('["not", "a", "mapping"]')
+    with pytest.raises(VideoError, match="must map clip names to transcripts"):
+        read_transcripts(tmp_path / "t.json")
+    (tmp_path / "t.txt").write_text("clip1 bin blue at f two now\n\nclip2.mp4 set red\n")
+    assert read_transcripts(tmp_path / "t.txt") == {"clip1": "bin blue at f two now", "clip2": "set red"}

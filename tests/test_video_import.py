@@ -231,3 +231,12 @@ def test_targets_solve_onto_a_third_party_avatar(tmp_path):
     human = np.load(next((out / "opening").glob("*.npy")))
     gap = lip_gap(target, load_gltf(avatar), names)
     assert np.corrcoef(gap, human)[0, 1] > 0.8
+
+
+def test_nothing_importable_is_a_clear_error(tmp_path):
+    junk = tmp_path / "notes.mp4"
+    junk.write_text("not a video")
+    proc = run_cli("import-video", str(junk), "--out", str(tmp_path / "o"), "--subject", "s1", check=False)
+    assert (
+        proc.returncode == 2 and "none of the 1 video(s) could be imported" in proc.stderr and str(junk) in proc.stderr
+    )
