@@ -93,7 +93,7 @@ def target_methods(dataset, test) -> dict[str, dict[str, np.ndarray]]:
             track = Track.load(root / "tracks" / f"{ex.id}.npz")
             n = len(np.load(root / "opening" / f"{ex.id}.npy"))
             w, _ = clip_targets(track, match.rest, template, match.correspondence, method, n, dataset_fps(dataset),
-                                match.rest_cut)  # fmt: skip
+                                match.rest_cut, words=ex.words)  # fmt: skip
             out[method][ex.id] = targets.to_arkit(w, template.basis_names)
     return out
 

@@ -138,3 +138,53 @@ def test_transcripts_file_must_map_names(tmp_path):
         read_transcripts(tmp_path / "t.json")
     (tmp_path / "t.txt").write_text("clip1 bin blue at f two now\n\nclip2.mp4 set red\n")
     assert read_transcripts(tmp_path / "t.txt") == {"clip1": "bin blue at f two now", "clip2": "set red"}
+
+
+def test_contact_frames_shut_the_targets_lips_and_leave_the_rest_alone():
+    from speechmesh.face.arkit import ARKIT_BLENDSHAPES
+    from speechmesh.face.default import default_template
+    from speechmesh.lipsync_metrics import lip_gap
+    from speechmesh.video.targets import close_at_contact
+
+    names = list(ARKIT_BLENDSHAPES)
+    col = {n: i for i, n in enumerate(names)}
+    template = default_template()
+    t = 60
+    opening = 0.05 + 0.15 * np.abs(np.sin(np.linspace(0, 6 * np.pi, t)))  # eye-corner units
+    weights = np.zeros((t, len(names)))
+    weights[:, col["jawOpen"]] = 0.05 + 2.5 * opening  # the solve opens with the speaker, never quite shut
+    weights[:, col["mouthLowerDownLeft"]] = weights[:, col["mouthLowerDownRight"]] = 0.2
+    contact = np.array([10, 30, 50])
+    opening[contact] = 0.005  # the real lips touch here
+    weights[contact, col["jawOpen"]] = 0.3  # jaw dropped behind sealed lips (as at an M)
+    weights[20] = np.nan  # a lost face stays lost
+    rest_opening = 0.006
+
+    out = close_at_contact(weights, opening, rest_opening, template, names)
+
+    gap_before, gap_after = lip_gap(np.nan_to_num(weights), template), lip_gap(np.nan_to_num(out), template)
+    speaking_median = np.median(gap_after[np.isfinite(opening) & (opening > 0.05)])
+    assert np.all(gap_after[contact] <= 0.02 * speaking_median)  # shut, not merely nearer
+    assert np.all(out[contact, col["mouthClose"]] <= out[contact, col["jawOpen"]] + 1e-6)
+    np.testing.assert_allclose(out[contact, col["jawOpen"]], 0.3, atol=1e-6)  # closed by the lips, jaw kept
+    others = np.setdiff1d(np.arange(t), np.r_[contact, 20])
+    np.testing.assert_allclose(out[others], weights[others], atol=1e-6)
+    assert np.isnan(out[20]).all()
+    assert gap_before[contact].min() > 0.2 * speaking_median  # the case was one to fix
+
+
+def test_contact_scales_the_opening_channels_when_mouth_close_cannot_reach():
+    from speechmesh.face.arkit import ARKIT_BLENDSHAPES
+    from speechmesh.face.default import default_template
+    from speechmesh.lipsync_metrics import lip_gap
+    from speechmesh.video.targets import close_at_contact
+
+    names = list(ARKIT_BLENDSHAPES)
+    col = {n: i for i, n in enumerate(names)}
+    template = default_template()
+    opening = np.array([0.1, 0.12, 0.004, 0.11, 0.09])
+    weights = np.zeros((5, len(names)))
+    weights[:, col["mouthUpperUpLeft"]] = weights[:, col["mouthUpperUpRight"]] = 0.6  # no jaw: lips parted by lips
+    out = close_at_contact(weights, opening, 0.005, template, names)
+    assert lip_gap(out, template)[2] <= 0.02 * np.median(lip_gap(weights, template))
+    assert out[2, col["mouthClose"]] == 0.0 and out[2, col["mouthUpperUpLeft"]] < 0.6

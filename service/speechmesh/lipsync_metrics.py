@@ -80,10 +80,15 @@ def lip_gap_direction(template: Template, names: Sequence[str] = ARKIT_BLENDSHAP
 
 def speaking_mask(words: Sequence[Word], n_frames: int, fps: float) -> np.ndarray:
     """Frames whose centre lies inside a word, (T,) bool."""
-    centres = (np.arange(n_frames) + 0.5) / fps
-    mask = np.zeros(n_frames, dtype=bool)
+    return inside_words(words, (np.arange(n_frames) + 0.5) / fps)
+
+
+def inside_words(words: Sequence[Word], times: np.ndarray) -> np.ndarray:
+    """Which of ``times`` (seconds) fall inside a word, bool of the same shape."""
+    times = np.asarray(times, dtype=np.float64)
+    mask = np.zeros(times.shape, dtype=bool)
     for w in words:
-        mask |= (centres >= w.start) & (centres < w.end)
+        mask |= (times >= w.start) & (times < w.end)
     return mask
 
 

@@ -28,6 +28,7 @@ from ..datasets.manifest import write_manifest
 from ..errors import SpeechmeshError, VideoError
 from ..face.arkit import ARKIT_BLENDSHAPES
 from ..face.template import Template
+from ..lipsync_metrics import inside_words
 from ..words import Word, words_to_json
 from . import geometry, targets
 from .decode import VIDEO_SUFFIXES, iter_frames, probe, read_audio
@@ -190,10 +191,11 @@ def match_subject(tracks: Sequence[Track], template: Template, share: float = RE
 
 def clip_targets(
     track: Track, rest: np.ndarray, template: Template, corr: targets.Correspondence, method: str, n_out: int,
-    fps: float, rest_cut: float, aligned: np.ndarray | None = None,
+    fps: float, rest_cut: float, aligned: np.ndarray | None = None, words: Sequence[Word] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """(targets n_out × K in the template's order, tracked opening n_out), NaN where the face was lost;
-    ``aligned``: the track's pose-free landmarks when already computed."""
+    ``aligned``: the track's pose-free landmarks when already computed; ``words``: the clip's timed words, which
+    tell speaking frames for ``targets.close_at_contact``."""
     if aligned is None:
         aligned = geometry.remove_head_pose(track.landmarks, track.valid)
     opening = geometry.lip_opening(track.landmarks)
@@ -203,9 +205,12 @@ def clip_targets(
         weights = targets.blendshape_targets(
             track.blendshapes, track.blendshape_names, opening, template, corr.scale, opening <= rest_cut
         )
+    video_fps = track.fps or fps
+    speaking = inside_words(words, track.times + 0.5 / video_fps) if words else None
+    weights = targets.close_at_contact(weights, opening, rest_cut, template, template.basis_names, speaking)
     valid = track.valid & np.isfinite(weights).all(axis=1)
     both = np.concatenate([weights, opening[:, None]], axis=1)
-    out, ok = geometry.resample_to_frames(track.times, both, valid, track.fps or fps, fps, n_out)
+    out, ok = geometry.resample_to_frames(track.times, both, valid, video_fps, fps, n_out)
     out[~ok] = np.nan
     return out[:, :-1].astype(np.float32), out[:, -1].astype(np.float32)
 
@@ -266,8 +271,11 @@ def import_videos(
     for index, (cid, (video, track)) in enumerate(sorted(tracks.items())):
         audio_path = out / "audio" / f"{cid}.wav"
         n_out = max(1, round(sf.info(str(audio_path)).duration * settings.fps))
+        words = None
+        if settings.align_dir and (settings.align_dir / f"{video.stem}.align").is_file():
+            words = read_grid_align(settings.align_dir / f"{video.stem}.align")
         weights, opening = clip_targets(track, match.rest, template, match.correspondence, settings.method, n_out,
-                                        settings.fps, match.rest_cut, aligned_by_clip[cid])  # fmt: skip
+                                        settings.fps, match.rest_cut, aligned_by_clip[cid], words)  # fmt: skip
         if settings.template == "default":
             weights = targets.to_arkit(weights, template.basis_names)
         np.save(out / "targets" / f"{cid}.npy", weights)
@@ -275,9 +283,6 @@ def import_videos(
         line: dict = {"id": cid, "audio": f"audio/{cid}.wav", "target": f"targets/{cid}.npy",
                       "subject": settings.subject, "split": split_of(index, settings.split_every),
                       "fps": settings.fps}  # fmt: skip
-        words = None
-        if settings.align_dir and (settings.align_dir / f"{video.stem}.align").is_file():
-            words = read_grid_align(settings.align_dir / f"{video.stem}.align")
         if words:
             line["words"] = words_to_json(words)
             line["text"] = " ".join(w.word for w in words)

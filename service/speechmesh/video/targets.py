@@ -24,7 +24,7 @@ from ..errors import TemplateError
 from ..face.arkit import ARKIT_BLENDSHAPES
 from ..face.basis_fit import BasisFitter
 from ..face.template import Template
-from ..lipsync_metrics import lip_gap_direction
+from ..lipsync_metrics import CLOSED_SHARE, lip_gap_direction
 from .geometry import EYE_OUTER_LEFT, EYE_OUTER_RIGHT, similarity
 
 TARGET_METHODS = ("landmarks", "blendshape")
@@ -189,6 +189,62 @@ def blendshape_targets(
         w = np.clip((w - baseline) / (1.0 - baseline), 0.0, 1.0)
     gains = calibrate_lip_channels(w, opening * scale, template, template.basis_names)
     return np.clip(w * gains, 0.0, 1.0).astype(np.float32)
+
+
+def close_at_contact(
+    weights: np.ndarray,
+    opening: np.ndarray,
+    rest_opening: float,
+    template: Template,
+    names: Sequence[str],
+    speaking: np.ndarray | None = None,
+) -> np.ndarray:
+    """Where the tracked lips touch, make the targets' lips touch too: T × K weights (``names`` order).
+
+    Neither method closes the template's lips exactly where the video's close (a fit trades a little lip contact
+    for the cheeks and chin; MediaPipe's ``mouthClose`` runs small), and a target that leaves the lips a hair
+    apart teaches a network to leave them apart. Contact frames are those whose tracked opening is at most
+    ``CLOSED_SHARE`` of the clip's median opening while speaking (the benchmarks' own reading of "shut";
+    ``speaking`` is a T mask, and without one every frame with the lips apart counts), where openings up to
+    ``rest_opening`` (the subject's rest range) count as touching. On those
+    frames the template's gap is brought down to the tracked one, scaled by the clip's own ratio of template
+    gap to tracked opening: first by ``mouthClose`` (up to ``jawOpen``, so the jaw stays where the solve put
+    it), then by scaling the lips' own opening channels down, and last the jaw, ``mouthClose`` with it so that
+    it never exceeds ``jawOpen``. Every other frame is left as it is.
+    """
+    w = np.array(weights, dtype=np.float64)
+    direction = lip_gap_direction(template, names)
+    apart = np.maximum(np.asarray(opening, dtype=np.float64) - rest_opening, 0.0)
+    ok = np.isfinite(w).all(axis=1) & np.isfinite(apart)
+    if (ok & (apart > 0)).sum() < 2:
+        return w.astype(np.float32)
+    gap = np.where(ok, np.nan_to_num(w) @ direction, 0.0)
+    ratio = max(float(gap[ok] @ apart[ok]) / float(apart[ok] @ apart[ok]), 0.0)  # template gap per unit opening
+    over = ok & (apart > 0) if speaking is None or not (ok & speaking).any() else ok & np.asarray(speaking, bool)
+    contact = ok & (np.nan_to_num(opening, nan=np.inf) <= CLOSED_SHARE * np.median(opening[over]))
+    # a residue below 1 % of the speaking gap is shut enough (mouthClose never cancels jawOpen to the last bit)
+    tolerance = 0.01 * max(float(np.median(gap[over])), 0.0)
+    excess = np.where(contact, np.maximum(gap - ratio * apart - tolerance, 0.0), 0.0)
+    column = {n: i for i, n in enumerate(names)}
+    close, jaw = column.get("mouthClose"), column.get("jawOpen")
+    if close is not None and jaw is not None and direction[close] < 0:
+        add = np.minimum(excess / -direction[close], np.maximum(w[:, jaw] - w[:, close], 0.0))
+        add = np.where(contact, add, 0.0)
+        w[:, close] += add
+        excess -= add * -direction[close]
+    lips = direction > 0  # the lips' own opening channels first, then the jaw with mouthClose
+    jaw_pair = np.zeros_like(lips)
+    for c in (jaw, close):
+        if c is not None:
+            lips[c], jaw_pair[c] = False, True
+    for scaled in (lips, jaw_pair):
+        share = np.where(ok, np.nan_to_num(w[:, scaled]) @ direction[scaled], 0.0)  # what these channels open
+        factor = np.ones(len(w))
+        todo = (excess > 1e-12) & (share > 1e-12)
+        factor[todo] = np.clip(1.0 - excess[todo] / share[todo], 0.0, 1.0)
+        w[:, scaled] *= factor[:, None]
+        excess = np.maximum(excess - (1.0 - factor) * share, 0.0)
+    return w.astype(np.float32)
 
 
 def eye_corner_distance(rest: np.ndarray) -> float:
