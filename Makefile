@@ -5,7 +5,9 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-APT_PACKAGES := espeak-ng festival festvox-kallpc16k festvox-kdlpc16k festvox-us-slt-hts sox nginx chromium
+APT_PACKAGES := espeak-ng festival festvox-kallpc16k festvox-kdlpc16k festvox-us-slt-hts sox nginx chromium curl
+# Node.js (the TypeScript client, three.js checks, the web demo): Debian's, unless a node is already on PATH.
+APT_NODE := nodejs npm
 # Without recommends (docker-compose would pull in a whole Docker engine): only `docker-compose config` is run.
 APT_LEAN := docker-compose
 APT_STAMP := .cache/apt.stamp
@@ -15,6 +17,7 @@ RUFF_PATHS := service tests benchmarks clients deploy
 
 $(APT_STAMP): Makefile
 	@missing=""; for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	command -v node >/dev/null && command -v npm >/dev/null || missing="$$missing $(APT_NODE)"; \
 	if [ -n "$$missing" ]; then \
 	  echo "installing apt packages:$$missing"; \
 	  SUDO=""; [ "$$(id -u)" = 0 ] || SUDO=sudo; \

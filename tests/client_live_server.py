@@ -25,17 +25,10 @@ def ensure_client_importable() -> None:
         sys.path.insert(0, str(REPO / "clients" / "python"))
 
 
-def grpc_server_available() -> bool:
-    try:
-        return importlib.util.find_spec("speechmesh.server.grpc_server") is not None
-    except ImportError:
-        return False
-
-
 @dataclass
 class LiveServer:
     url: str
-    grpc_target: str | None  # host:port, or None while the gRPC front end does not exist
+    grpc_target: str  # host:port
     proc: subprocess.Popen
     log_path: Path
 
@@ -52,10 +45,10 @@ def live_server() -> LiveServer:
     if _SERVER is not None and _SERVER.proc.poll() is None:
         return _SERVER
     port = free_port()
-    grpc_port = free_port() if grpc_server_available() else 0
+    grpc_port = free_port()
     log_path = Path(tempfile.mkdtemp(prefix="speechmesh-client-test-")) / "server.log"
     proc, url = start_serve(["--port", str(port), "--grpc-port", str(grpc_port), "--model-dir", str(shared_model_dir()),
                              "--workers", "1", "--prepare-mode", "thread", "--max-batch-wait", "0"], log_path, cwd=REPO)  # fmt: skip
     atexit.register(stop_serve, proc)
-    _SERVER = LiveServer(url, f"127.0.0.1:{grpc_port}" if grpc_port else None, proc, log_path)
+    _SERVER = LiveServer(url, f"127.0.0.1:{grpc_port}", proc, log_path)
     return _SERVER

@@ -5,19 +5,18 @@ from __future__ import annotations
 import csv
 import threading
 from itertools import pairwise
-from pathlib import Path
 
 import librosa
 import numpy as np
 import pytest
 
+from shared_data import SPEECH
 from speechmesh.alignment import Alignment, align, guess_pronunciation, phones_for_words
 from speechmesh.audio import Audio, audio_from_array, decode_audio
 from speechmesh.errors import InvalidTextError
 from speechmesh.text import normalise_transcript
 from speechmesh.words import Word
 
-SPEECH = Path(__file__).resolve().parents[1].parent / "shared" / "speech"
 ARPABET = set(
     "AA AE AH AO AW AY B CH D DH EH ER EY F G HH IH IY JH K L M N NG OW OY P R S SH T TH UH UW V W Y Z ZH".split()
 )

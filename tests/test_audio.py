@@ -5,13 +5,13 @@ from __future__ import annotations
 import csv
 import io
 import math
-from pathlib import Path
 
 import librosa
 import numpy as np
 import pytest
 import soundfile as sf
 
+from shared_data import SHARED
 from speechmesh.audio import (
     DEFAULT_MAX_SECONDS,
     MIN_SECONDS,
@@ -28,7 +28,6 @@ from speechmesh.audio import (
 )
 from speechmesh.errors import AudioTooLongError, AudioTooShortError, InvalidAudioError
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 SPEECH = SHARED / "speech"
 
 # (soundfile format, subtype, file suffix): every encoding the service promises to accept.

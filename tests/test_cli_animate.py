@@ -4,16 +4,15 @@ from __future__ import annotations
 
 import json
 import struct
-from pathlib import Path
 
 import numpy as np
 import pytest
 import soundfile as sf
 
+from shared_data import SPEECH
 from speechmesh.cli import main
 from speechmesh.face.default import default_template
 
-SPEECH = Path(__file__).resolve().parents[1].parent / "shared" / "speech"
 CLIP = SPEECH / "cmusphinx_goforward.wav"
 TEXT = "go forward ten meters"
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from client_live_server import ensure_client_importable, grpc_server_available, live_server
+from client_live_server import ensure_client_importable, live_server
 from test_server_support import server_settings, speech_clips
 
 ensure_client_importable()
@@ -33,7 +33,6 @@ from speechmesh_client.audio import chunks  # noqa: E402
 CLIPS = speech_clips()
 SHORT = CLIPS[0]  # "ten of clubs", 1.1 s
 SECOND = CLIPS[1]
-needs_grpc = pytest.mark.skipif(not grpc_server_available(), reason="speechmesh.server.grpc_server does not exist yet")
 
 
 @pytest.fixture(scope="module")
@@ -215,13 +214,10 @@ def test_wav_reader_matches_soundfile_and_converts_wider_samples(tmp_path):
 def grpc_client(server):
     from speechmesh_client import GrpcClient
 
-    if server.grpc_target is None:
-        pytest.skip("the server runs without gRPC")
     with GrpcClient(server.grpc_target) as client:
         yield client
 
 
-@needs_grpc
 def test_grpc_animate_equals_rest(server, grpc_client, reference):
     from speechmesh_client import AsyncGrpcClient
 
@@ -246,7 +242,6 @@ def test_grpc_animate_equals_rest(server, grpc_client, reference):
     np.testing.assert_allclose(asyncio.run(run()).weights, reference.weights, atol=6e-7)
 
 
-@needs_grpc
 def test_grpc_errors_match_rest(rest, grpc_client):
     path, text, _ = SHORT
     for kw in (dict(audio=path, text=text, style="grumpy"), dict(audio=b"this is not audio", transcribe=False),
@@ -260,7 +255,6 @@ def test_grpc_errors_match_rest(rest, grpc_client):
         assert g.detail == r.detail
 
 
-@needs_grpc
 def test_stream_a_wav_file_as_fast_as_possible(grpc_client, reference):
     path, text, _ = SHORT
     stream = grpc_client.stream_animate(path, text=text, chunk_seconds=0.05)
@@ -273,7 +267,6 @@ def test_stream_a_wav_file_as_fast_as_possible(grpc_client, reference):
     assert stream.status.audio_seconds == pytest.approx(SHORT[2], abs=0.02)
 
 
-@needs_grpc
 def test_async_stream_from_an_async_generator_at_real_time_pace(server):
     from speechmesh_client import AsyncGrpcClient
 

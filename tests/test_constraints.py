@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from shared_data import SPEECH
 from speechmesh.audio import decode_audio
 from speechmesh.face.arkit import ARKIT_BLENDSHAPES
 from speechmesh.face.default import default_template
@@ -15,8 +16,6 @@ from speechmesh.lipsync_metrics import bilabial_closure, lip_gap, speaking_mask
 from speechmesh.pipeline import AnimateRequest, Pipeline, PipelineSettings
 from speechmesh.teacher.constraints import close_lips_at_bilabials
 from speechmesh.words import Phone
-
-SPEECH = Path(__file__).resolve().parents[1].parent / "shared" / "speech"
 
 
 @pytest.fixture(scope="module")

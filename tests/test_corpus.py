@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import soundfile as sf
 
+from shared_data import SHARED
 from speechmesh.audio import SAMPLE_RATE, decode_audio, frame_count
 from speechmesh.corpus.augment import SNR_RANGE_DB, augment, reverberate, room_impulse_response
 from speechmesh.corpus.real import (
@@ -32,7 +33,6 @@ from speechmesh.datasets import load_dataset, load_target
 from speechmesh.errors import DatasetError
 from speechmesh.teacher.styles import TEACHER_STYLES
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 CORPUS = SHARED / "corpus"
 needs_corpus = pytest.mark.skipif(not (CORPUS / "manifest.tsv").is_file(), reason=f"no real corpus at {CORPUS}")
 needs_espeak = pytest.mark.skipif(shutil.which("espeak-ng") is None, reason="espeak-ng is not installed")

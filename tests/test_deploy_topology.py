@@ -11,7 +11,6 @@ The tests share one topology and run in file order: the kill comes last.
 from __future__ import annotations
 
 import contextlib
-import importlib.util
 import json
 import os
 import re
@@ -34,8 +33,6 @@ from test_server_support import free_port, speech_clips
 REPO = Path(__file__).resolve().parents[1]
 NGINX_CONF = REPO / "deploy" / "nginx" / "nginx.conf"
 NGINX = shutil.which("nginx") or "/usr/sbin/nginx"
-HAS_GRPC_SERVER = importlib.util.find_spec("speechmesh.server.grpc_server") is not None
-needs_grpc = pytest.mark.skipif(not HAS_GRPC_SERVER, reason="service/speechmesh/server/grpc_server.py is not there yet")
 
 CLIPS = speech_clips()[:3]  # the shortest real clips: the topology is under test, not long-clip throughput
 READY_SECONDS = 150  # two replicas load the model and warm up at once on a loaded 2-core machine
@@ -89,7 +86,7 @@ class Replica:
 
 
 def start_replica(tmp: Path, name: str) -> Replica:
-    http_port, grpc_port = free_port(), free_port() if HAS_GRPC_SERVER else 0
+    http_port, grpc_port = free_port(), free_port()
     log = tmp / f"{name}.log"
     # Threads: one process per replica, so SIGKILL takes the whole replica down (no orphaned workers).
     env = {**os.environ, "SPEECHMESH_WORKERS": "1", "SPEECHMESH_PREPARE_MODE": "thread", "SPEECHMESH_API_KEYS": "",
@@ -135,7 +132,7 @@ def topology(tmp_path_factory):
         scratch = tmp / "nginx"
         scratch.mkdir()
         http_port, grpc_port = free_port(), free_port()
-        grpc_ports = [r.grpc_port or free_port() for r in replicas]  # without gRPC: addresses nobody listens on
+        grpc_ports = [r.grpc_port for r in replicas]
         conf = scratch / "nginx.conf"
         conf.write_text(render_nginx_conf(NGINX_CONF.read_text(), http_upstreams=[r.address for r in replicas],
                                           grpc_upstreams=[f"127.0.0.1:{p}" for p in grpc_ports],
@@ -265,7 +262,6 @@ def weights_of(response) -> np.ndarray:
     return np.frombuffer(w.data, dtype="<f4").reshape(tuple(w.shape))
 
 
-@needs_grpc
 def test_grpc_through_the_balancer_reaches_both_replicas(topology, references):
     from grpc_health.v1 import health_pb2
 
@@ -340,7 +336,6 @@ def test_a_replica_killed_mid_run_loses_no_request(topology, references):
     assert httpx.get(f"{topology.http}/readyz", timeout=10).status_code == 200
 
 
-@needs_grpc
 def test_grpc_routes_around_the_dead_replica(topology, references):
     from grpc_health.v1 import health_pb2
 

@@ -277,12 +277,9 @@ def test_every_format_on_both_spaces_and_templates(node, tmp_path, grid, ict):
 
 
 def test_default_head_exports_validate(node, tmp_path):
-    try:
-        from speechmesh.face.default import default_template
+    from speechmesh.face.default import default_template
 
-        head = default_template()
-    except (ImportError, TemplateError) as exc:
-        pytest.skip(f"default head not available yet: {exc}")
+    head = default_template()
     anim = weights_animation(head, n_frames=20, duration=0.8)
     r = check_glbs(node, tmp_path, {"head": encode(anim, "glb").data})["head"]
     assert r["three"]["meshes"][0]["morphTargetNames"] == head.basis_names

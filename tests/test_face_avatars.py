@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from shared_data import ICT_FACEKIT as ICT
 from speechmesh.errors import TemplateError
 from speechmesh.face.arkit import ARKIT_BLENDSHAPES
 from speechmesh.face.avatars import load_gltf, load_obj_folder, missing_metadata
@@ -16,7 +17,6 @@ from speechmesh.face.basis_fit import fit_weights
 from speechmesh.face.names import match_blendshapes
 from speechmesh.face.template import LANDMARKS, REGIONS, Template
 
-ICT = Path(__file__).resolve().parents[1].parent / "shared" / "assets" / "ict-facekit" / "face_f16.npz"
 pytestmark = pytest.mark.skipif(not ICT.exists(), reason="the ICT FaceKit rig is not in ../shared")
 
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-SPEECH = Path(__file__).resolve().parents[1].parent / "shared" / "speech"
+from shared_data import SPEECH
+
 STYLES = ["calm", "lively"]
 
 

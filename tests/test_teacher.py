@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import csv
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from shared_data import SPEECH
 from speechmesh.alignment import align
 from speechmesh.audio import SAMPLE_RATE, Audio, decode_audio, frame_count, loudness_envelope
 from speechmesh.errors import InvalidWordsError, TemplateError, UnknownStyleError
@@ -26,7 +26,6 @@ from speechmesh.lipsync_metrics import (
 from speechmesh.teacher import TEACHER_STYLES, TeacherStyle, add_blinks, teacher_weights
 from speechmesh.words import Phone, Word
 
-SPEECH = Path(__file__).resolve().parents[1].parent / "shared" / "speech"
 IDX = {n: i for i, n in enumerate(ARKIT_BLENDSHAPES)}
 MOUTH = [i for n, i in IDX.items() if n.startswith(("jaw", "mouth", "tongue"))]
 

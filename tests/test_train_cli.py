@@ -14,10 +14,9 @@ import numpy as np
 import pytest
 import soundfile as sf
 
+from shared_data import SPEECH
 from speechmesh.cli import main
 from speechmesh.modeldir import load_model_dir
-
-SPEECH = Path(__file__).resolve().parents[1].parent / "shared" / "speech"
 
 
 def clips() -> list[tuple[Path, str]]:

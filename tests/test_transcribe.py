@@ -4,18 +4,17 @@ from __future__ import annotations
 
 import csv
 from itertools import pairwise
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from shared_data import SPEECH
 from speechmesh.audio import audio_from_array, decode_audio
 from speechmesh.errors import ModelDirError
 from speechmesh.text import normalise_transcript
 from speechmesh.transcribe import MODEL_DIR_ENV, _clean_times, model_dir, transcribe, transcribe_and_align
 from speechmesh.words import Word
 
-SPEECH = Path(__file__).resolve().parents[1].parent / "shared" / "speech"
 CLIP = "librivox_sense_sensibility_0870.wav"  # 7 s of read speech: long enough for a meaningful error rate
 
 

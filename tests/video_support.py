@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+from shared_data import SHARED
+
 GRID = SHARED / "video" / "grid_s1"
 
 

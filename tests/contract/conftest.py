@@ -119,8 +119,6 @@ def ts_client() -> Path:
     node, npm = shutil.which("node"), shutil.which("npm")
     if not (node and npm):
         pytest.skip("node and npm are needed for the TypeScript client (apt-get install nodejs npm)")
-    if not (TS / "package.json").exists() or not (TS / "src" / "index.ts").exists():
-        pytest.skip("clients/typescript is not in this tree yet (no package.json / src/index.ts)")
     dist = TS / "dist" / "index.js"
     if _stale(dist, TS / "src"):
         tsc = TS / "node_modules" / ".bin" / "tsc"
