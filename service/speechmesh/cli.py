@@ -257,6 +257,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--phones", action="store_true", help="list every phone")
     p.set_defaults(func=cmd_align)
 
+    from .exporters.base import CONTENTS, FORMATS  # light: no model or audio stack
+
     p = sub.add_parser("animate", help="animate one audio file into one output file")
     p.add_argument("audio")
     group = p.add_mutually_exclusive_group()
@@ -264,8 +266,8 @@ def build_parser() -> argparse.ArgumentParser:
     group.add_argument("--words", help="JSON file of [{word, start, end}] in seconds")
     p.add_argument("--style", help="a style name, or JSON weights of a mix")
     p.add_argument("--backend", choices=["model", "procedural"], default="model")
-    p.add_argument("--content", choices=["offsets", "vertices", "weights", "all"], default="all")
-    p.add_argument("--format", help="npz npy f32 json glb usda usdc usdz (default: from the extension of -o)")
+    p.add_argument("--content", choices=CONTENTS, default="all")
+    p.add_argument("--format", help=f"{' '.join(FORMATS)} (default: from the extension of -o)")
     p.add_argument("--avatar", help="an ARKit-named .glb to animate instead of the default head")
     p.add_argument("--model", help="model directory (default: the bundled model)")
     p.add_argument("--engine", choices=["onnx", "torch"], default="onnx")

@@ -151,6 +151,8 @@ def livelink_to_weights(
     duration = t[-1] + 1.0 / row_rate  # the last row covers one sample interval
     n_out = max(1, round(duration * out_fps))
     grid = np.arange(n_out, dtype=np.float64) / out_fps
+    on_grid = np.abs(t * out_fps - np.round(t * out_fps)) < 1e-6  # rows at the output's own frame times are
+    t = np.where(on_grid, np.round(t * out_fps) / out_fps, t)  # taken as they are, not mixed with a neighbour
     out = np.stack([np.interp(grid, t, w[:, k]) for k in range(w.shape[1])], axis=1)
     return out.astype(np.float32), out_fps
 

@@ -32,6 +32,8 @@ def check_format(format: str) -> str:
 def format_from_extension(path: str) -> str:
     """The format a file name asks for (``clip.usdz`` → ``usdz``; ``.usd`` is written as usdc)."""
     suffix = PurePath(path).suffix.lower().lstrip(".")
+    if PurePath(path).name.lower().endswith(".a2f.json"):
+        return "a2f.json"
     if suffix == "usd":
         return "usdc"
     if suffix not in FORMATS:
@@ -77,6 +79,14 @@ def encode(
         from .json_weights import encode_json
 
         return encode_json(animation, content)
+    if fmt == "csv":
+        from .livelink_csv import encode_csv
+
+        return encode_csv(animation, content)
+    if fmt == "a2f.json":
+        from .a2f_json import encode_a2f_json
+
+        return encode_a2f_json(animation, content)
     if fmt == "glb":
         from .gltf import encode_glb
 

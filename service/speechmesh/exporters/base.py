@@ -12,7 +12,7 @@ from ..animation import Animation
 from ..errors import SpeechmeshError
 from ..words import words_to_json
 
-FORMATS = ("npz", "npy", "f32", "json", "glb", "usda", "usdc", "usdz")
+FORMATS = ("npz", "npy", "f32", "json", "glb", "usda", "usdc", "usdz", "csv", "a2f.json")
 CONTENTS = ("offsets", "vertices", "weights", "all")
 
 # Registered types where IANA has one (model/gltf-binary, model/vnd.usda, model/vnd.usdz+zip); numpy files and
@@ -26,6 +26,8 @@ MEDIA_TYPES: dict[str, str] = {
     "usda": "model/vnd.usda",
     "usdc": "application/octet-stream",
     "usdz": "model/vnd.usdz+zip",
+    "csv": "text/csv",
+    "a2f.json": "application/json",
 }
 
 
