@@ -1,0 +1,81 @@
+"""Live Link Face UDP packets as Unreal receives them, decoded by an independent implementation (PyPI
+PyLiveLinkFace 0.1) after a real trip over loopback UDP."""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import numpy as np
+import pytest
+from pylivelinkface import FaceBlendShape, PyLiveLinkFace
+
+from client_live_server import ensure_client_importable
+
+ensure_client_importable()
+
+from speechmesh_client.livelink import (  # noqa: E402
+    ARKIT_NAMES,
+    VALUE_COUNT,
+    LiveLinkSender,
+    encode_packet,
+    to_live_link_values,
+)
+
+ARKIT_CAMEL = [n[0].lower() + n[1:] for n in ARKIT_NAMES]
+
+
+@pytest.fixture
+def receiver():
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(5.0)
+    yield sock
+    sock.close()
+
+
+def test_the_app_s_order_is_unreal_s():
+    assert [m.name for m in FaceBlendShape][:52] == list(ARKIT_NAMES)
+    assert len(FaceBlendShape) == VALUE_COUNT == 61
+
+
+def test_a_frame_arrives_as_live_link_face_sent_it(receiver):
+    rng = np.random.default_rng(3)
+    weights = rng.uniform(0, 1, 52).astype(np.float32)
+    names = ARKIT_CAMEL[::-1]  # the sender maps by name, not by position
+    with LiveLinkSender("127.0.0.1", receiver.getsockname()[1], subject="Speaker_1", fps=25.0) as sender:
+        sender.send(weights, names)
+        data, _ = receiver.recvfrom(2048)
+    found, face = PyLiveLinkFace.decode(data)
+    assert found and face.name == "Speaker_1" and face.uuid == sender.device_id
+    assert face.fps == 25 and face._denominator == 1 and face._version == 6
+    for k, name in enumerate(names):
+        assert face.get_blendshape(FaceBlendShape[name[0].upper() + name[1:]]) == pytest.approx(weights[k], abs=1e-7)
+    assert all(face.get_blendshape(FaceBlendShape[n]) == 0.0 for n in ("HeadYaw", "LeftEyePitch", "RightEyeRoll"))
+    seconds_of_day = face._frames / 25.0
+    now = time.localtime()
+    assert abs(seconds_of_day - (now.tm_hour * 3600 + now.tm_min * 60 + now.tm_sec)) < 5  # the wall clock's timecode
+
+
+def test_frames_leave_at_their_times(receiver):
+    frames = [(i / 25.0, np.full(52, i / 20.0, np.float32)) for i in range(20)]
+    with LiveLinkSender("127.0.0.1", receiver.getsockname()[1], fps=25.0) as sender:
+        t0 = time.perf_counter()
+        sender.play(frames, ARKIT_CAMEL, delay=0.05)
+        elapsed = time.perf_counter() - t0
+        arrived = [PyLiveLinkFace.decode(receiver.recvfrom(2048)[0])[1] for _ in frames]
+    assert [round(f.get_blendshape(FaceBlendShape.JawOpen) * 20) for f in arrived] == list(range(20))  # in order
+    assert elapsed >= 0.05 + 19 / 25.0  # paced at the frames' times, not sent in a burst
+    assert len(sender.sent_late_s) == 20 and min(sender.sent_late_s) >= 0.0
+
+
+def test_bad_packets_are_refused():
+    with pytest.raises(ValueError, match="61"):
+        encode_packet(np.zeros(52), "s", "$" + "0" * 36, 0, 0.0, 25.0)
+    with pytest.raises(ValueError, match="UUID"):
+        encode_packet(np.zeros(61), "s", "device", 0, 0.0, 25.0)
+
+
+def test_unknown_channels_are_left_at_zero():
+    values = to_live_link_values([0.7, 0.2], ["jawOpen", "someoneElsesShape"])
+    assert values[ARKIT_NAMES.index("JawOpen")] == pytest.approx(0.7) and np.count_nonzero(values) == 1
