@@ -17,8 +17,8 @@ import argparse
 import io
 import os
 import platform
-import re
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -30,6 +30,8 @@ from speechmesh.face.template import Template
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
+TITLE = "Exporters"
+RESULTS = "exporters"
 CLIPS = ("librivox_sense_sensibility_0870.wav", "librivox_sense_sensibility_0880.wav")
 SECONDS = 10.0
 
@@ -99,7 +101,12 @@ def timed(fn, repeats: int) -> tuple[float, object]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--write", type=Path, help="replace the '## Exporters' section of this Markdown file")
+    ap.add_argument(
+        "--write",
+        type=Path,
+        help="replace the '## Exporters' section of this Markdown file and write "
+        "its results to docs/results/exporters.json",
+    )
     args = ap.parse_args()
 
     from speechmesh.pipeline import AnimateRequest, Pipeline
@@ -134,42 +141,68 @@ def main() -> int:
     rows = []
     for i, (space, fmt, content, lossless) in enumerate(CASES):
         enc = results[i]
-        note = ""
+        shares = [e / (r + e) for e, r in zip(encode_times[i], request_times, strict=True)]
+        row = {"space": space, "format": fmt + (" lossless" if lossless else ""), "content": content,
+               "size_mb": round(sizes[i] / 1e6, 2), "encode_ms": round(statistics.median(encode_times[i]) * 1000),
+               "share": round(statistics.median(shares), 2)}  # fmt: skip
         basis = enc.metadata.get("basis")
         if basis:
-            note = (f"{basis['method']}, K = {basis['components']}, relative error {basis['relative_error']:.1e}"
-                    if basis["method"] == "pca" else "one target per frame, exact")  # fmt: skip
+            row["basis"] = {"method": basis["method"], "components": basis["components"],
+                            "relative_error": float(f"{basis['relative_error']:.1e}")}  # fmt: skip
         elif fmt == "glb":
-            note = f"{enc.metadata['morph_targets']} morph targets, {enc.metadata['sparse_targets']} of them sparse"
-        shares = [e / (r + e) for e, r in zip(encode_times[i], request_times, strict=True)]
-        rows.append((space, fmt + (" lossless" if lossless else ""), content, sizes[i],
-                     statistics.median(encode_times[i]), statistics.median(shares), note))  # fmt: skip
+            row["morph_targets"], row["sparse_targets"] = enc.metadata["morph_targets"], enc.metadata["sparse_targets"]
+        rows.append(row)
+    report = {
+        "audio_seconds": SECONDS, "fps": anim.fps, "frames": anim.n_frames, "backend": backend,
+        "template": template_note, "vertices": template.n_vertices, "triangles": len(template.faces),
+        "blendshapes": 0 if template.basis is None else template.basis.shape[0], "repeats": args.repeats,
+        "request_s": round(request_s, 2),
+        "stages_ms": {k: round(v * 1000) for k, v in anim.metadata.get("timings", {}).items()},
+        "share_budget": 0.2, "machine": f"{os.cpu_count()} cores, {platform.machine()}, load average "
+        f"{os.getloadavg()[0]:.1f} at the end", "rows": rows,
+    }  # fmt: skip
+    table = render(report) + "\n" + NOTES
+    print(table)
+    if args.write:
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from rest_common import write_section
 
-    cpu = f"{os.cpu_count()} cores, {platform.machine()}, load average {os.getloadavg()[0]:.1f} at the end"
+        write_section(args.write, TITLE, table, report, RESULTS)
+    return 0
+
+
+def note(row: dict) -> str:
+    basis = row.get("basis")
+    if basis:
+        return (f"{basis['method']}, K = {basis['components']}, relative error {basis['relative_error']:.1e}"
+                if basis["method"] == "pca" else "one target per frame, exact")  # fmt: skip
+    if "morph_targets" in row:
+        return f"{row['morph_targets']} morph targets, {row['sparse_targets']} of them sparse"
+    return ""
+
+
+def render(r: dict) -> str:
+    """The section, from the report that docs/results/exporters.json holds (every number of the table is there)."""
     lines = [
-        "## Exporters",
+        f"## {TITLE}",
         "",
-        f"10.0 s of real speech (LibriVox, two clips joined) at {anim.fps:g} fps = {anim.n_frames} frames, {backend} "
-        f"backend, on the {template_note}: {template.n_vertices} vertices, {len(template.faces)} triangles, "
-        f"{0 if template.basis is None else template.basis.shape[0]} blendshapes. Machine: {cpu}. "
-        f"Command: `.venv/bin/python benchmarks/exporters.py --write docs/benchmarks.md`. "
-        f"Warm end-to-end request without encoding: {request_s:.2f} s (median of {args.repeats}; stages of the last: "
-        + ", ".join(f"{k} {v * 1000:.0f} ms" for k, v in anim.metadata.get("timings", {}).items())
-        + "). "
-        "Share = encode / (request + encode), median over repeats; the budget is 20%.",
+        f"{r['audio_seconds']:.1f} s of real speech (LibriVox, two clips joined) at {r['fps']:g} fps = {r['frames']} "
+        f"frames, {r['backend']} backend, on the {r['template']}: {r['vertices']} vertices, {r['triangles']} "
+        f"triangles, {r['blendshapes']} blendshapes. Machine: {r['machine']}. "
+        "Command: `.venv/bin/python benchmarks/exporters.py --write docs/benchmarks.md`; "
+        f"results: `docs/results/{RESULTS}.json`. "
+        f"Warm end-to-end request without encoding: {r['request_s']:.2f} s (median of {r['repeats']}; stages of the "
+        "last: " + ", ".join(f"{k} {v} ms" for k, v in r["stages_ms"].items()) + "). "
+        f"Share = encode / (request + encode), median over repeats; the budget is {r['share_budget']:.0%}.",
         "",
         "| space | format | content | size | encode | share | notes |",
         "| --- | --- | --- | ---: | ---: | ---: | --- |",
     ]
-    for space, fmt, content, size, seconds, share, note in rows:
-        flag = "" if share <= 0.2 else " ⚠"
-        lines.append(f"| {space} | {fmt} | {content} | {size / 1e6:.2f} MB | {seconds * 1000:.0f} ms | "
-                     f"{share:.0%}{flag} | {note} |")  # fmt: skip
-    table = "\n".join(lines) + "\n\n" + NOTES
-    print(table)
-    if args.write:
-        write_section(args.write, table)
-    return 0
+    for row in r["rows"]:
+        flag = "" if row["share"] <= r["share_budget"] else " ⚠"
+        lines.append(f"| {row['space']} | {row['format']} | {row['content']} | {row['size_mb']:.2f} MB | "
+                     f"{row['encode_ms']} ms | {row['share']:.0%}{flag} | {note(row)} |")  # fmt: skip
+    return "\n".join(lines) + "\n"
 
 
 NOTES = """\
@@ -183,15 +216,6 @@ shapes to a few MB (dense: 52 × V × 12 bytes). Vertex space glb fits a per-seq
 is meant for reading by people; tools should ask for usdc or usdz. npz is stored uncompressed: deflate saves about
 a third of the size but costs several times the whole request.
 """
-
-
-def write_section(path: Path, section: str) -> None:
-    """Replace (or append) the '## Exporters' section, leaving other benchmarks' sections alone."""
-    text = path.read_text() if path.exists() else "# Benchmarks\n"
-    pattern = re.compile(r"^## Exporters\n.*?(?=^## |\Z)", re.S | re.M)
-    found = pattern.search(text)
-    text = pattern.sub(lambda _: section + "\n", text) if found else text.rstrip("\n") + "\n\n" + section
-    path.write_text(text.rstrip("\n") + "\n")
 
 
 if __name__ == "__main__":

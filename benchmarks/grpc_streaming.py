@@ -8,7 +8,10 @@ For N concurrent streams (real clips of ../shared/speech, looped, 20 ms PCM16 ch
 * whether the streams kept up: p99 per-frame latency under 250 ms and every status within 1 s of the end;
 * the server's CPU (user + system seconds per second, from /proc), on a 2-core machine.
 
-    .venv/bin/python benchmarks/grpc_streaming.py --streams 1 4 8 16 24 --seconds 10
+    .venv/bin/python benchmarks/grpc_streaming.py --streams 1 4 8 16 24 --write docs/benchmarks.md
+
+``--write`` replaces the section "gRPC streaming (StreamAnimate)" of that file and writes its results to
+docs/results/grpc_streaming.json.
 """
 
 from __future__ import annotations
@@ -31,13 +34,15 @@ ROOT = Path(__file__).resolve().parents[1]
 SPEECH = ROOT.parent / "shared" / "speech"
 sys.path.insert(0, str(ROOT / "service"))
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from rest_common import cpu_seconds, free_port  # noqa: E402
+from rest_common import cpu_seconds, free_port, machine, results_note, write_section  # noqa: E402
 
 from speechmesh.server.proto import load  # noqa: E402
 
 pb2, pb2_grpc = load()
 CHUNK_S = 0.02
 KEEP_UP_P99 = 0.25
+TITLE = "gRPC streaming (StreamAnimate)"
+RESULTS = "grpc_streaming"
 
 
 def clip_audio(seconds: float, offset: int) -> np.ndarray:
@@ -105,6 +110,12 @@ def main() -> None:
     ap.add_argument("--lookahead", type=float, default=0.3)
     ap.add_argument("--backend", choices=["model", "procedural"], default="model")
     ap.add_argument("--model-dir", default=None)
+    ap.add_argument(
+        "--write",
+        type=Path,
+        help=f"replace the '## {TITLE}' section of this Markdown file and write "
+        f"its results to docs/results/{RESULTS}.json",
+    )
     args = ap.parse_args()
     port, grpc_port = free_port(), free_port()
     cmd = [sys.executable, "-m", "speechmesh.cli", "serve", "--port", str(port), "--grpc-port", str(grpc_port),
@@ -120,9 +131,8 @@ def main() -> None:
         asyncio.run(run_level(address, 1, 2.0, args.lookahead, backend))  # warm: text model, first session runs
         print(f"# {platform.node()} {os.cpu_count()} cores, {platform.processor() or platform.machine()}; "
               f"backend {args.backend}, lookahead {args.lookahead} s, {args.seconds:g} s per stream, {CHUNK_S * 1e3:.0f} ms chunks")  # fmt: skip
-        print("| streams | first frame p50 / max (ms) | frame latency p50 / p99 (ms) | end→status max (ms) | "
-              "server CPU (cores) | kept up |")  # fmt: skip
-        print("|---|---|---|---|---|---|")
+        before = machine()
+        levels = []
         for n in args.streams:
             c0, t0 = cpu_seconds(server.pid), time.monotonic()
             results = asyncio.run(run_level(address, n, args.seconds, args.lookahead, backend))
@@ -133,12 +143,58 @@ def main() -> None:
             # lookahead were sent, so it is the compute and queueing alone
             p50, p99 = np.percentile(lat, 50), np.percentile(lat, 99)
             tail = max(r["tail"] for r in results)
-            ok = p99 < KEEP_UP_P99 and tail < 1.0
-            print(f"| {n} | {1e3 * np.median(firsts):.0f} / {1e3 * firsts.max():.0f} | {1e3 * p50:.0f} / {1e3 * p99:.0f} "
-                  f"| {1e3 * tail:.0f} | {cpu:.2f} | {'yes' if ok else 'no'} |", flush=True)  # fmt: skip
+            levels.append({"streams": n, "first_frame_p50_ms": round(1e3 * float(np.median(firsts))),
+                           "first_frame_max_ms": round(1e3 * float(firsts.max())), "frame_p50_ms": round(1e3 * p50),
+                           "frame_p99_ms": round(1e3 * p99), "end_to_status_max_ms": round(1e3 * tail),
+                           "server_cores": round(cpu, 2), "kept_up": bool(p99 < KEEP_UP_P99 and tail < 1.0)})  # fmt: skip
+            print(row(levels[-1]), flush=True)
+        report = {"backend": args.backend, "model_dir": args.model_dir or "the bundled default model",
+                  "lookahead_s": args.lookahead, "audio_s_per_stream": args.seconds, "chunk_ms": round(CHUNK_S * 1e3),
+                  "keep_up_p99_ms": round(KEEP_UP_P99 * 1e3), "keep_up_status_ms": 1000, "machine_start": before,
+                  "machine_end": machine(), "command": " ".join(["benchmarks/grpc_streaming.py", *sys.argv[1:]]),
+                  "levels": levels}  # fmt: skip
+        section = render(report)
+        print(section)
+        if args.write:
+            write_section(args.write, TITLE, section, report, RESULTS)
     finally:
         server.terminate()
         server.wait(30)
+
+
+def row(x: dict) -> str:
+    return (f"| {x['streams']} | {x['first_frame_p50_ms']} / {x['first_frame_max_ms']} | {x['frame_p50_ms']} / "
+            f"{x['frame_p99_ms']} | {x['end_to_status_max_ms']} | {x['server_cores']:.2f} | "
+            f"{'yes' if x['kept_up'] else 'no'} |")  # fmt: skip
+
+
+def render(r: dict) -> str:
+    """The section, from the report that docs/results/grpc_streaming.json holds."""
+    kept = [x for x in r["levels"] if x["kept_up"]]
+    lines = [
+        f"## {TITLE}",
+        "",
+        f"Command: `.venv/bin/python {r['command']}` (a real `speechmesh serve` process, {r['model_dir']}, backend "
+        f"{r['backend']}, 1 thread preprocessing worker; clients in the benchmark process, real clips looped, "
+        f"{r['audio_s_per_stream']:g} s of audio per stream in {r['chunk_ms']} ms PCM16 chunks at real-time pace, "
+        f"lookahead {r['lookahead_s']:g} s); {results_note(RESULTS)}. Machine: {r['machine_start']} at the start, "
+        f"{r['machine_end']} at the end. Frame latency is measured from the moment a frame could be final (its own "
+        'audio and the lookahead were sent), i.e. the compute and queueing on top of the lookahead. "Kept up": p99 '
+        f"frame latency < {r['keep_up_p99_ms']} ms and every status within {r['keep_up_status_ms']} ms of EndOfStream.",
+        "",
+        "| streams | first frame p50 / max (ms) | frame latency p50 / p99 (ms) | end→status max (ms) | "
+        "server CPU (cores) | kept up |",
+        "|---|---|---|---|---|---|",
+        *(row(x) for x in r["levels"]),
+        "",
+        "The first frame needs its own 40 ms of audio and the lookahead before it can be final, so its latency is "
+        "that plus the compute. The server's CPU counts the server process alone; the clients ran on the same machine "
+        "and took some of its CPU.",
+    ]
+    if kept:
+        most = max(kept, key=lambda x: x["streams"])
+        lines.append(f"The most streams that kept up here: {most['streams']}, using {most['server_cores']:.2f} cores.")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

@@ -199,9 +199,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.write:
         from rest_common import machine, write_section
 
-        write_section(
-            args.write, SECTION, table(report, machine(), " ".join(["benchmarks/human_motion.py", *argv_or_sys(argv)]))
-        )
+        command = " ".join(["benchmarks/human_motion.py", *argv_or_sys(argv)])
+        write_section(args.write, SECTION, table(report, machine(), command), report, "human_motion")
     print(json.dumps({k: v for k, v in report.items() if k != "per_clip"}, indent=2))
     return 0
 
@@ -215,6 +214,8 @@ def argv_or_sys(argv: list[str] | None) -> list[str]:
 
 def table(report: dict, machine: str, command: str) -> str:
     """The Markdown section for docs/benchmarks.md, from a report."""
+    from rest_common import results_note
+
     lines = [
         f"## {SECTION}", "",
         f"{report['clips']} held-out clips ({report['audio_seconds']} s) of `{report['dataset']}` (split "
@@ -225,7 +226,7 @@ def table(report: dict, machine: str, command: str) -> str:
         f"the share where the system's shut too. Real-face style `{report['real_face_style']}`, teacher style "
         f"`{report['teacher_style']}`; the ridge baseline is fitted on {report['ridge_train_clips']} training clips; "
         f"targets are `{report['target_method']}` in the dataset. Machine: {machine}. Command: `{command}`; "
-        "results: `docs/results/human_motion.json`.", "",
+        f"{results_note('human_motion')}.", "",
         "| system | r (lag 0) | best r | lag | bilabial |", "| --- | ---: | ---: | ---: | ---: |",
     ]  # fmt: skip
     for name, s in report["summary"].items():

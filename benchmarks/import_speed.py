@@ -68,25 +68,25 @@ def main(argv: list[str] | None = None) -> int:
         "cpu_ms_per_frame": round(1000 * cpu_s / frames, 2), "wall_ms_per_frame": round(1000 * wall_s / frames, 2),
         "tracker_only_cpu_ms_per_frame": round(tracker_ms, 2),
         "target_ms_per_frame": 25.0, "cores": 1, "machine": f"{os.cpu_count()} CPUs, {platform.processor() or 'x86_64'}",
-        "command": "benchmarks/import_speed.py --clips " + str(args.clips),
+        "command": "benchmarks/import_speed.py --clips " + str(args.clips) + (" --write docs/benchmarks.md" if args.write else ""),
     }  # fmt: skip
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2) + "\n")
     if args.write:
-        from rest_common import machine, write_section
+        from rest_common import machine, results_note, write_section
 
         write_section(args.write, "Video import speed", "\n".join([
             "## Video import speed", "",
             f"`speechmesh import-video` on {result['clips']} GRID clips ({result['frames']} frames of 360 × 288), the "
             "process pinned to one core: decoding, audio, MediaPipe Face Landmarker (one thread), head-pose removal "
-            f"and the landmark solve. Machine: {machine()}. Command: `{result['command']}`; results: "
-            "`docs/results/import_speed.json`.", "",
+            f"and the landmark solve. Machine: {machine()}. Command: `{result['command']}`; "
+            f"{results_note('import_speed')}.", "",
             "| CPU per frame | wall per frame | of which MediaPipe alone (CPU) | target |",
             "| ---: | ---: | ---: | ---: |",
-            f"| {result['cpu_ms_per_frame']:.1f} ms | {result['wall_ms_per_frame']:.1f} ms | "
-            f"{result['tracker_only_cpu_ms_per_frame']:.1f} ms | ≤ 25 ms |", "",
-        ]))  # fmt: skip
+            f"| {result['cpu_ms_per_frame']:.2f} ms | {result['wall_ms_per_frame']:.2f} ms | "
+            f"{result['tracker_only_cpu_ms_per_frame']:.2f} ms | ≤ {result['target_ms_per_frame']:g} ms |", "",
+        ]), result, "import_speed")  # fmt: skip
     print(json.dumps(result, indent=2))
     return 0
 

@@ -25,6 +25,11 @@ def load(path: Path) -> dict | None:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
+def results_ref(*names: str) -> str:
+    """How a section names the results files its tables come from (tests/test_docs_numbers.py checks them)."""
+    return "results: " + ", ".join(f"`docs/results/{n}.json`" for n in names)
+
+
 def fmt(v: object, digits: int = 4) -> str:
     return f"{v:.{digits}f}" if isinstance(v, (int, float)) else "–"
 
@@ -120,6 +125,7 @@ def human_motion_section(human: dict, card) -> list[str]:
         ),
         "Targets: r ≥ 0.8 at the best lag (within ±1) in the real-face style; ≥ 0.55 in a teacher style; the raw",
         "network shuts ≥ 95 % of the bilabials the speaker shuts.",
+        f"Command: `benchmarks/human_motion.py`; {results_ref('human_motion')}.",
         "",
         "| system | r (lag 0) | best r | lag | bilabial |",
         "| --- | ---: | ---: | ---: | ---: |",
@@ -206,6 +212,7 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "LVE on the default head (metres², CodeTalker's definition) and weight MAE per face region. The synthetic and",
         "real-speech splits are scored against the teacher's targets, the GRID split against the tracked real face.",
+        "Command: `speechmesh evaluate`; " + results_ref(*(s for s, r in held.items() if r)) + ".",
         "",
         "| split | clips | LVE (m²) | MVE (m) | weight MAE | upper face | lower face |",
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
@@ -235,6 +242,7 @@ def main(argv: list[str] | None = None) -> int:
             "Real-time factors are whole-pipeline seconds per audio second on the 2-core machine while other jobs",
             "shared it: compare them with each other, not with docs/benchmarks.md. `NAME[STYLE]` rows are the model in",
             "one style; they reuse the served request's features, so their real-time factors count the model alone.",
+            f"Command: `benchmarks/real_speech.py`; {results_ref('real_speech')}.",
             "",
             "| system | bilabial closure | pause closure | opening correlation | upper-face activity | real-time factor |",
             "| --- | ---: | ---: | ---: | ---: | ---: |",
@@ -250,6 +258,8 @@ def main(argv: list[str] | None = None) -> int:
         lines += [
             "",
             f"## Ablation (the paper's Table 3), {ablation['epochs_each']} epochs each, same data, seed and optimiser",
+            "",
+            f"Command: `benchmarks/ablation.py`; {results_ref('ablation')}.",
             "",
             "| variant | Test A LVE | Test A MAE upper / lower | Test B LVE | Test B MAE upper / lower | real val MAE upper / lower |",
             "| --- | ---: | ---: | ---: | ---: | ---: |",

@@ -18,9 +18,10 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rest_common import clips, machine, model_dir, write_section  # noqa: E402
+from rest_common import clips, machine, model_dir, results_note, write_section  # noqa: E402
 
 TITLE = "REST service: model stage batching"
+RESULTS = "rest_batching"
 
 
 def run(pipeline, batches) -> tuple[float, int, float]:
@@ -67,7 +68,12 @@ def main() -> int:
     ap.add_argument("--batch-sizes", default="1,2,4,8,16")
     ap.add_argument("--threads", default="1,2", help="ONNX Runtime intra-op threads to compare")
     ap.add_argument("--seconds", type=float, default=5.0, help="per batch size")
-    ap.add_argument("--write", type=Path, help=f"replace the '## {TITLE}' section of this Markdown file")
+    ap.add_argument(
+        "--write",
+        type=Path,
+        help=f"replace the '## {TITLE}' section of this Markdown file and write "
+        f"its results to docs/results/{RESULTS}.json",
+    )
     args = ap.parse_args()
 
     from speechmesh.pipeline import AnimateRequest, Pipeline, PipelineSettings
@@ -93,37 +99,41 @@ def main() -> int:
             }, args.seconds / 5)  # fmt: skip
             ratios = {"equal": r["equal"][0] / r["equal alone"][0], "fifo": r["fifo"][0] / r["mixed alone"][0],
                       "grouped": r["grouped"][0] / r["mixed alone"][0]}  # fmt: skip
-            rows.append((threads, b, {k: (r[k][0], ratios[k], r[k][1]) for k in ratios}))
+            rows.append({"ort_threads": threads, "max_batch": b, **{
+                k: {"items_per_s": round(r[k][0], 1), "x_alone": round(ratios[k], 2), "mean_batch": round(r[k][1], 1)}
+                for k in ratios}})  # fmt: skip
             print(threads, b, {k: f"{r[k][0]:.1f}/s x{x:.2f} (mean batch {r[k][1]:.1f})" for k, x in ratios.items()},
                   flush=True)  # fmt: skip
-    mean_audio = statistics.mean(p.audio.duration for p in prepared)
+    report = {"model": described, "clips": len(prepared), "mean_audio_s": round(statistics.mean(p.audio.duration
+              for p in prepared), 1), "equal_clip_s": round(middle.audio.duration, 1), "max_padding": 0.2,
+              "machine_start": before, "machine_end": machine(), "rows": rows}  # fmt: skip
     lines = [
         f"## {TITLE}",
         "",
-        f"The fusion model alone (ONNX Runtime, CPU) on the {len(prepared)} real clips of ../shared/speech with their "
-        f"transcripts (mean {mean_audio:.1f} s), batches padded to their longest clip; {described}. Machine: "
-        f"{before} at the start, {machine()} at the end. Command: `.venv/bin/python benchmarks/rest_batching.py "
-        "--write docs/benchmarks.md`.",
+        f"The fusion model alone (ONNX Runtime, CPU) on the {report['clips']} real clips of ../shared/speech with their "
+        f"transcripts (mean {report['mean_audio_s']:.1f} s), batches padded to their longest clip; {described}. Machine: "
+        f"{before} at the start, {report['machine_end']} at the end. Command: `.venv/bin/python benchmarks/rest_batching.py "
+        f"--write docs/benchmarks.md`; {results_note(RESULTS)}.",
         "",
-        f"Equal: {middle.audio.duration:.1f} s clips only (what batching itself gains); FIFO: the clips in turn, "
+        f"Equal: {report['equal_clip_s']:.1f} s clips only (what batching itself gains); FIFO: the clips in turn, "
         "padded to the longest of each batch (a batcher blind to length); grouped: the server's batches "
-        "(`pool.pick_batch`, at most 20% padding) of a queue of the clips in turn. Items/s, and in brackets × the same "
-        "clips one at a time, measured in turns with them.",
+        f"(`pool.pick_batch`, at most {report['max_padding']:.0%} padding) of a queue of the clips in turn. Items/s, "
+        "and in brackets × the same clips one at a time, measured in turns with them.",
         "",
         "| ORT threads | max batch | equal | FIFO | grouped | grouped: mean batch |",
         "| ---: | ---: | ---: | ---: | ---: | ---: |",
         *(
-            f"| {t} | {b} | "
-            + " | ".join(f"{r[k][0]:.1f} ({r[k][1]:.2f}×)" for k in ("equal", "fifo", "grouped"))
-            + f" | {r['grouped'][2]:.1f} |"
-            for t, b, r in rows
+            f"| {r['ort_threads']} | {r['max_batch']} | "
+            + " | ".join(f"{r[k]['items_per_s']:.1f} ({r[k]['x_alone']:.2f}×)" for k in ("equal", "fifo", "grouped"))
+            + f" | {r['grouped']['mean_batch']:.1f} |"
+            for r in rows
         ),  # fmt: skip
         "",
     ]
     table = "\n".join(lines)
     print(table)
     if args.write:
-        write_section(args.write, TITLE, table)
+        write_section(args.write, TITLE, table, report, RESULTS)
     return 0
 
 

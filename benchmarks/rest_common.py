@@ -1,8 +1,9 @@
 """What the service benchmarks share: a served `speechmesh serve`, the model it serves, the real clips, the
-machine and its processes' CPU (from /proc), and docs/benchmarks.md."""
+machine and its processes' CPU (from /proc), and the sections of docs/*.md with their results files."""
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import re
@@ -86,8 +87,21 @@ def machine() -> str:
     return f"{os.cpu_count()} cores, {platform.machine()}, load average {load}"
 
 
-def write_section(path: Path, title: str, section: str) -> None:
-    """Replace (or append) the '## <title>' section, leaving other benchmarks' sections alone."""
+def results_note(name: str) -> str:
+    """How a section names its results file; tests/test_docs_numbers.py checks the section's tables against it."""
+    return f"results: `docs/results/{name}.json`"
+
+
+def write_section(path: Path, title: str, section: str, results: dict | None = None, name: str = "") -> None:
+    """Replace (or append) the '## <title>' section, leaving other benchmarks' sections alone; with ``results``, also
+    write them to results/NAME.json beside the Markdown file (docs/results/ for docs/*.md), which the section must
+    name (``results_note``): every number of the section's tables is to be found in that file."""
+    if results is not None:
+        if not name or results_note(name) not in section:
+            raise ValueError(f"the section '{title}' does not name its results file ({results_note(name or '?')})")
+        out = path.parent / "results" / f"{name}.json"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(results, indent=2) + "\n")
     text = path.read_text() if path.exists() else "# Benchmarks\n"
     pattern = re.compile(rf"^## {re.escape(title)}\n.*?(?=^## |\Z)", re.S | re.M)
     found = pattern.search(text)

@@ -27,12 +27,14 @@ from rest_common import (  # noqa: E402
     machine,
     model_dir,
     process_tree,
+    results_note,
     start_serve,
     write_section,
 )
 from rest_throughput import load, request_body  # noqa: E402
 
 TITLE = "REST service: CPU per request"
+RESULTS = "rest_cpu"
 
 
 def cpu_by_process(root: int) -> dict[int, float]:
@@ -66,7 +68,12 @@ def main() -> int:
     ap.add_argument("--model-dir")
     ap.add_argument("--prepare-threads", default="2,1", help="comma-separated settings to compare")
     ap.add_argument("--seconds", type=float, default=15.0, help="per concurrency level")
-    ap.add_argument("--write", type=Path, help=f"replace the '## {TITLE}' section of this Markdown file")
+    ap.add_argument(
+        "--write",
+        type=Path,
+        help=f"replace the '## {TITLE}' section of this Markdown file and write "
+        f"its results to docs/results/{RESULTS}.json",
+    )
     args = ap.parse_args()
     model, described = model_dir(args.model_dir)
     bodies = [request_body(*c) for c in clips()]
@@ -86,36 +93,50 @@ def main() -> int:
         finally:
             proc.terminate()
             proc.wait(timeout=60)
-    table = render(rows, described, before, args.seconds)
+    report = results(rows, described, before, args.seconds)
+    table = render(report)
     print(table)
     if args.write:
-        write_section(args.write, TITLE, table)
+        write_section(args.write, TITLE, table, report, RESULTS)
     return 0
 
 
-def render(rows, described: str, before: str, seconds: float) -> str:
+def results(rows, described: str, before: str, seconds: float) -> dict:
+    """What docs/results/rest_cpu.json holds: every number of the section, rounded as it shows them."""
+    by = {(t, c): m["requests/s"] for t, c, m in rows}
+    return {
+        "model": described, "workers": 2, "seconds_per_level": seconds, "machine_start": before, "machine_end": machine(),
+        "rows": [{"prepare_threads": t, "concurrency": c, "requests_per_s": round(m["requests/s"], 2),
+                  "preprocessing_ms": round(m["workers ms"]), "per_process_ms": [round(w) for w in m["per worker ms"]],
+                  "server_ms": round(m["server ms"], 1), "client_ms": round(m["client ms"], 1),
+                  "cores_busy": round(m["cores"], 2), "errors": m["errors"]} for t, c, m in rows],
+        "scaling_16_over_1": {str(t): round(by[(t, 16)] / by[(t, 1)], 2)
+                              for t in dict.fromkeys(t for t, _, _ in rows) if (t, 1) in by and (t, 16) in by},
+    }  # fmt: skip
+
+
+def render(r: dict) -> str:
     lines = [
         f"## {TITLE}",
         "",
-        f"`speechmesh serve` with 2 preprocessing processes serving {described}; closed-loop clients on the same "
-        f"machine send the real clips with their transcripts for json weights, {seconds:g} s per level. CPU from "
-        f"/proc (utime + stime). Machine: {before} at the start, {machine()} at the end. Command: "
-        "`.venv/bin/python benchmarks/rest_cpu.py --write docs/benchmarks.md`.",
+        f"`speechmesh serve` with {r['workers']} preprocessing processes serving {r['model']}; closed-loop clients on "
+        f"the same machine send the real clips with their transcripts for json weights, {r['seconds_per_level']:g} s "
+        f"per level. CPU from /proc (utime + stime). Machine: {r['machine_start']} at the start, {r['machine_end']} at "
+        f"the end. Command: `.venv/bin/python benchmarks/rest_cpu.py --write docs/benchmarks.md`; "
+        f"{results_note(RESULTS)}.",
         "",
         "| torch/BLAS threads per process | concurrency | requests/s | preprocessing CPU ms/request (per process) "
         "| server ms/request | client ms/request | cores busy | errors |",
         "| ---: | ---: | ---: | --- | ---: | ---: | ---: | ---: |",
     ]
-    for threads, concurrency, m in rows:
-        per = " + ".join(f"{w:.0f}" for w in m["per worker ms"])
-        lines.append(f"| {threads} | {concurrency} | {m['requests/s']:.2f} | {m['workers ms']:.0f} ({per}) | "
-                     f"{m['server ms']:.1f} | {m['client ms']:.1f} | {m['cores']:.2f} | {m['errors']} |")  # fmt: skip
-    by = {(t, c): m["requests/s"] for t, c, m in rows}
+    for x in r["rows"]:
+        per = " + ".join(str(w) for w in x["per_process_ms"])
+        lines.append(f"| {x['prepare_threads']} | {x['concurrency']} | {x['requests_per_s']:.2f} | "
+                     f"{x['preprocessing_ms']} ({per}) | {x['server_ms']:.1f} | {x['client_ms']:.1f} | "
+                     f"{x['cores_busy']:.2f} | {x['errors']} |")  # fmt: skip
     lines.append("")
-    for threads in dict.fromkeys(t for t, _, _ in rows):
-        if (threads, 1) in by and (threads, 16) in by:
-            lines.append(f"{threads} thread(s): concurrency 16 gives {by[(threads, 16)] / by[(threads, 1)]:.2f}× the "
-                         "requests/s of concurrency 1.")  # fmt: skip
+    for threads, ratio in r["scaling_16_over_1"].items():
+        lines.append(f"{threads} thread(s): concurrency 16 gives {ratio:.2f}× the requests/s of concurrency 1.")
     return "\n".join(lines) + "\n"
 
 

@@ -18,9 +18,10 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rest_common import clips, machine, model_dir, write_section  # noqa: E402
+from rest_common import clips, machine, model_dir, results_note, write_section  # noqa: E402
 
 TITLE = "REST service: preprocessing in threads or processes"
+RESULTS = "rest_prepare"
 
 
 def throughput(pool, requests) -> float:
@@ -36,7 +37,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model-dir")
     ap.add_argument("--rounds", type=int, default=4)
-    ap.add_argument("--write", type=Path, help=f"replace the '## {TITLE}' section of this Markdown file")
+    ap.add_argument(
+        "--write",
+        type=Path,
+        help=f"replace the '## {TITLE}' section of this Markdown file and write "
+        f"its results to docs/results/{RESULTS}.json",
+    )
     args = ap.parse_args()
 
     from speechmesh.pipeline import AnimateRequest, PipelineSettings
@@ -58,22 +64,29 @@ def main() -> int:
         rows.append((mode, workers, rps, rps * audio / len(requests)))
         print(f"{mode} × {workers}: {rps:.2f} requests/s", flush=True)
     base = {mode: rps for mode, workers, rps, _ in rows if workers == 1}
+    report = {"model": described, "clips": len(requests), "rounds": args.rounds, "machine_start": before,
+              "machine_end": machine(), "rows": [{"workers": w, "kind": m, "requests_per_s": round(r, 2),
+              "audio_s_per_s": round(a, 1), "x_one_worker": round(r / base[m], 2)} for m, w, r, a in rows]}  # fmt: skip
     lines = [
         f"## {TITLE}",
         "",
-        f"The worker pool on {len(requests)} real clips with transcripts, {args.rounds} rounds submitted at once; "
-        f"{described}. Machine: {before} at the start, {machine()} at the end. Command: "
-        "`.venv/bin/python benchmarks/rest_prepare.py --write docs/benchmarks.md`.",
+        f"The worker pool on {report['clips']} real clips with transcripts, {args.rounds} rounds submitted at once; "
+        f"{described}. Machine: {before} at the start, {report['machine_end']} at the end. Command: "
+        f"`.venv/bin/python benchmarks/rest_prepare.py --write docs/benchmarks.md`; {results_note(RESULTS)}.",
         "",
         "| workers | kind | requests/s | audio s/s | × one worker of its kind |",
         "| ---: | --- | ---: | ---: | ---: |",
-        *(f"| {w} | {m} | {r:.2f} | {a:.1f} | {r / base[m]:.2f} |" for m, w, r, a in rows),
+        *(
+            f"| {r['workers']} | {r['kind']} | {r['requests_per_s']:.2f} | {r['audio_s_per_s']:.1f} | "
+            f"{r['x_one_worker']:.2f} |"
+            for r in report["rows"]
+        ),  # fmt: skip
         "",
     ]
     table = "\n".join(lines)
     print(table)
     if args.write:
-        write_section(args.write, TITLE, table)
+        write_section(args.write, TITLE, table, report, RESULTS)
     return 0
 
 

@@ -24,9 +24,19 @@ from collections import defaultdict
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rest_common import clip_near, clips, free_port, machine, model_dir, start_serve, write_section  # noqa: E402
+from rest_common import (  # noqa: E402
+    clip_near,
+    clips,
+    free_port,
+    machine,
+    model_dir,
+    results_note,
+    start_serve,
+    write_section,
+)
 
 TITLE = "REST service: throughput and latency"
+RESULTS = "rest_throughput"
 STAGES = ("queue", "decode", "mel", "alignment", "text_model", "batch_wait", "model", "encode")
 
 
@@ -120,7 +130,12 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=30.0, help="per concurrency level")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="preprocessing processes")
     ap.add_argument("--quick", action="store_true", help="concurrency 1,4,16 for 5 s each")
-    ap.add_argument("--write", type=Path, help=f"replace the '## {TITLE}' section of this Markdown file")
+    ap.add_argument(
+        "--write",
+        type=Path,
+        help=f"replace the '## {TITLE}' section of this Markdown file and write "
+        f"its results to docs/results/{RESULTS}.json",
+    )
     args = ap.parse_args()
     levels = [1, 4, 16] if args.quick else [int(c) for c in args.concurrency.split(",")]
     seconds = 5.0 if args.quick else args.seconds
@@ -149,45 +164,64 @@ def main() -> int:
         finally:
             proc.terminate()
             proc.wait(timeout=60)
-    table = render(rows, rtf, stage_rows, five, described, before, seconds, args.workers)
+    report = results(rows, rtf, stage_rows, five, described, before, seconds, args.workers)
+    table = render(report)
     print(table)
     if args.write:
-        write_section(args.write, TITLE, table)
+        write_section(args.write, TITLE, table, report, RESULTS)
     return 0
 
 
-def render(rows, rtf, stage_rows, five, described, before, seconds, workers) -> str:
+def results(rows, rtf, stage_rows, five, described, before, seconds, workers) -> dict:
+    """What docs/results/rest_throughput.json holds: every number of the section, rounded as it shows them."""
     by = {(r[0], r[1]): r for r in rows}
+    scaling = {label: round(by[(label, 16)][2] / by[(label, 1)][2], 2)
+               for label in ("batched", "unbatched") if (label, 16) in by and (label, 1) in by}  # fmt: skip
+    return {
+        "model": described, "workers": workers, "seconds_per_level": seconds, "machine_start": before,
+        "machine_end": machine(), "rtf_clip": five[0].name, "rtf_clip_s": round(five[2], 1), "rtf_repeats": 10,
+        "real_time_factor": {k: round(v, 3) for k, v in rtf.items()}, "rtf_target": 0.05,
+        "rows": [{"batching": r[0], "concurrency": r[1], "requests_per_s": round(r[2], 2), "audio_s_per_s": round(r[3], 1),
+                  "p50_s": round(r[4], 3), "p95_s": round(r[5], 3), "p99_s": round(r[6], 3), "mean_batch": round(r[7], 2),
+                  "errors": r[8]} for r in rows],
+        "scaling_16_over_1": scaling, "scaling_target": 1.8,
+        "stages_ms": [{"batching": label, "concurrency": c, **{s: round(means.get(s, 0.0), 1) for s in STAGES}}
+                      for (label, c), means in sorted(stage_rows.items())],
+    }  # fmt: skip
+
+
+def render(r: dict) -> str:
     lines = [
         f"## {TITLE}",
         "",
-        f"`speechmesh serve` with {workers} preprocessing processes and one model worker (ONNX Runtime, 1 thread) "
-        f"serving {described}; closed-loop clients on the same machine send the real clips in turn with their "
-        f"transcripts for json weights, {seconds:g} s per level. Machine: {before} at the start, {machine()} at the "
-        "end. Command: `.venv/bin/python benchmarks/rest_throughput.py --write docs/benchmarks.md`.",
+        f"`speechmesh serve` with {r['workers']} preprocessing processes and one model worker (ONNX Runtime, 1 thread) "
+        f"serving {r['model']}; closed-loop clients on the same machine send the real clips in turn with their "
+        f"transcripts for json weights, {r['seconds_per_level']:g} s per level. Machine: {r['machine_start']} at the "
+        f"start, {r['machine_end']} at the end. Command: `.venv/bin/python benchmarks/rest_throughput.py --write "
+        f"docs/benchmarks.md`; {results_note(RESULTS)}.",
         "",
-        f"Real-time factor at concurrency 1 ({five[0].name}, {five[2]:.1f} s, with transcript; median of 10, one keep-alive connection): "
-        + ", ".join(f"{k} {v:.3f}" for k, v in rtf.items())
-        + " (target ≤ 0.05).",
+        f"Real-time factor at concurrency 1 ({r['rtf_clip']}, {r['rtf_clip_s']:.1f} s, with transcript; median of "
+        f"{r['rtf_repeats']}, one keep-alive connection): "
+        + ", ".join(f"{k} {v:.3f}" for k, v in r["real_time_factor"].items())
+        + f" (target ≤ {r['rtf_target']:g}).",
         "",
         "| batching | concurrency | requests/s | audio s/s | p50 s | p95 s | p99 s | mean batch | errors |",
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
         *(
-            f"| {r[0]} | {r[1]} | {r[2]:.2f} | {r[3]:.1f} | {r[4]:.3f} | {r[5]:.3f} | {r[6]:.3f} | {r[7]:.2f} | {r[8]} |"
-            for r in rows
+            f"| {x['batching']} | {x['concurrency']} | {x['requests_per_s']:.2f} | {x['audio_s_per_s']:.1f} | "
+            f"{x['p50_s']:.3f} | {x['p95_s']:.3f} | {x['p99_s']:.3f} | {x['mean_batch']:.2f} | {x['errors']} |"
+            for x in r["rows"]
         ),  # fmt: skip
         "",
     ]
-    for label in ("batched", "unbatched"):
-        levels = sorted(c for lab, c in by if lab == label)
-        if 16 in levels and levels[0] == 1:
-            lines.append(f"Throughput at concurrency 16 over concurrency 1, {label}: "
-                         f"{by[(label, 16)][2] / by[(label, 1)][2]:.2f}× (target ≥ 1.8×).")  # fmt: skip
+    for label, ratio in r["scaling_16_over_1"].items():
+        lines.append(f"Throughput at concurrency 16 over concurrency 1, {label}: {ratio:.2f}× "
+                     f"(target ≥ {r['scaling_target']:g}×).")  # fmt: skip
     lines += ["", "Mean milliseconds per request in each stage (Server-Timing):", "",
               "| batching | concurrency | " + " | ".join(STAGES) + " |",
               "| --- | ---: | " + " | ".join("---:" for _ in STAGES) + " |"]  # fmt: skip
-    for (label, c), means in sorted(stage_rows.items()):
-        lines.append(f"| {label} | {c} | " + " | ".join(f"{means.get(s, 0.0):.1f}" for s in STAGES) + " |")
+    for x in r["stages_ms"]:
+        lines.append(f"| {x['batching']} | {x['concurrency']} | " + " | ".join(f"{x[s]:.1f}" for s in STAGES) + " |")
     return "\n".join(lines) + "\n"
 
 

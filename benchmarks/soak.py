@@ -4,6 +4,10 @@ and the server's memory (RSS of the server and all its worker processes) sampled
 least-squares line after warm-up (flat: no leak).
 
     python benchmarks/soak.py --minutes 10 --concurrency 32 [--model-dir DIR] [--json out.json]
+    python benchmarks/soak.py --minutes 10 --write docs/reliability.md
+
+``--write`` replaces the section "Soak (benchmarks/soak.py)" of that file and writes the full result to
+docs/results/soak-MINUTESmin.json.
 
 gRPC calls are mixed in when service/speechmesh/server/grpc_server.py imports; otherwise REST only.
 """
@@ -24,7 +28,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rest_common import clips, free_port, model_dir, process_tree, start_serve  # noqa: E402
+from rest_common import clips, free_port, machine, model_dir, process_tree, results_note, start_serve, write_section  # noqa: E402
+
+TITLE = "Soak (benchmarks/soak.py)"
 
 
 def tree_rss_bytes(pid: int) -> int:
@@ -151,6 +157,7 @@ async def sample_rss(pid: int, end: float, every: float, out: list[tuple[float, 
 
 async def main_async(args: argparse.Namespace) -> dict:
     model, model_desc = model_dir(args.model_dir)
+    started, before = time.strftime("%Y-%m-%d %H:%M"), machine()
     port, grpc_port = free_port(), (free_port() if grpc_available() and not args.rest_only else 0)
     log_path = Path(args.log or "/tmp/speechmesh-soak-server.log")
     proc = start_server(port, grpc_port, model, args.workers, log_path)
@@ -171,7 +178,17 @@ async def main_async(args: argparse.Namespace) -> dict:
                   if (proto == "rest" and status.startswith("5")) or status in ("INTERNAL", "UNKNOWN")
                   or status.startswith("transport"))  # fmt: skip
     total = sum(soak.statuses.values())
+    by_protocol = {}
+    for proto in sorted({p for p, _ in soak.statuses}):
+        mine = {status: n for (p, status), n in soak.statuses.items() if p == proto}
+        by_protocol[proto] = {
+            "requests": sum(mine.values()), "ok": mine.get("200" if proto == "rest" else "OK", 0),
+            "server_errors": sum(n for status, n in mine.items() if (proto == "rest" and status.startswith("5"))
+                                 or status in ("INTERNAL", "UNKNOWN") or status.startswith("transport")),
+        }  # fmt: skip
     return {
+        "started": started, "machine_start": before, "machine_end": machine(), "clips": len(soak.clips),
+        "by_protocol": by_protocol,
         "minutes": args.minutes, "concurrency": args.concurrency, "workers": args.workers, "model": model_desc,
         "grpc": bool(grpc_port), "cpus": os.cpu_count(), "requests": total,
         "throughput_rps": total / (args.minutes * 60), "server_errors": five_xx,
@@ -192,13 +209,59 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--log", help="the server's log file (default /tmp/speechmesh-soak-server.log)")
     p.add_argument("--json", help="write the full result here")
+    p.add_argument(
+        "--write",
+        type=Path,
+        help=f"replace the '## {TITLE}' section of this Markdown file "
+        "(docs/reliability.md) and write the result to docs/results/soak-MINUTESmin.json",
+    )
     args = p.parse_args()
     result = asyncio.run(main_async(args))
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1))
+    if args.write:
+        name = f"soak-{args.minutes:g}min"
+        command = " ".join(["python benchmarks/soak.py", *sys.argv[1:]])
+        write_section(args.write, TITLE, render(result, name, command), result, name)
     shown = {k: v for k, v in result.items() if k != "rss_samples"}
     print(json.dumps(shown, indent=1))
     sys.exit(1 if result["server_errors"] else 0)
+
+
+def render(r: dict, name: str, command: str) -> str:
+    """The section of docs/reliability.md, from the result that docs/results/NAME.json holds."""
+    rss, lat = r["rss"], r["latency_s"]
+    grown = rss["slope_mib_per_min"] * r["minutes"] * 0.8  # the line's rise over the run after warm-up
+    lines = [
+        f"## {TITLE}",
+        "",
+        f"`python benchmarks/soak.py --minutes {r['minutes']:g} --concurrency {r['concurrency']}` starts `speechmesh "
+        "serve` (process workers, REST and gRPC), and that many concurrent clients send the real clips of "
+        "../shared/speech with their transcripts, half REST (`format=json, content=weights`), half gRPC Animate "
+        "(weights), for the given time. It samples the RSS of the server and all its worker processes every 5 s and "
+        "fits a line after the first 20 % (warm-up).",
+        "",
+        f"Run on {r['started']}, **{r['minutes']:g} minutes**, concurrency {r['concurrency']}, {r['workers']} "
+        f"preprocessing processes, {r['model']}, {r['clips']} clips. Machine: {r['machine_start']} at the start, "
+        f"{r['machine_end']} at the end. Command: `{command}`; {results_note(name)}.",
+        "",
+        "| | requests | answered 200 / OK | 5xx / INTERNAL / transport errors | p50 | p95 | p99 | max |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for proto, label in (("rest", "REST"), ("grpc", "gRPC")):
+        if proto in r["by_protocol"]:
+            b, q = r["by_protocol"][proto], lat.get(proto, {})
+            times = " | ".join(f"{q[k]:.2f} s" if k in q else "–" for k in ("p50", "p95", "p99", "max"))
+            lines.append(f"| {label} | {b['requests']} | {b['ok']} | {b['server_errors']} | {times} |")
+    lines += [
+        "",
+        f"Throughput {r['throughput_rps']:.1f} requests/s. RSS (server + forkserver + workers): "
+        f"{rss['start_mib']:,.0f} MiB at start, {rss['after_warmup_mib']:,.0f} MiB after warm-up, "
+        f"{rss['end_mib']:,.0f} MiB at the end, {rss['max_mib']:,.0f} MiB at most, {rss['samples']} samples; slope "
+        f"after warm-up **{rss['slope_mib_per_min']:+.1f} MiB/min** ({grown:+.0f} MiB over the "
+        f"{r['minutes'] * 0.8:g} minutes after warm-up, {100 * grown / rss['after_warmup_mib']:.1f} %).",
+    ]
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":
