@@ -1,6 +1,6 @@
 """The aligner's fast first try against its fallback settings: CPU, boundaries and how many clips align.
 
-    .venv/bin/python benchmarks/alignment_settings.py [--corpus-step 6]
+    .venv/bin/python benchmarks/alignment_settings.py [--corpus-step 6] --json docs/results/alignment_settings.json
 
 On the real clips of ../shared/speech and every Nth clip of ../shared/corpus, each with its transcript:
 
@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
+import os
 import time
 from pathlib import Path
 
@@ -55,6 +57,7 @@ def phone_passes(decoder, pcm: bytes, tokens: list[str]) -> list[tuple[str, int]
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--corpus-step", type=int, default=6, help="every Nth clip of ../shared/corpus")
+    p.add_argument("--json", type=Path, help="write the results here (docs/results/alignment_settings.json)")
     args = p.parse_args(argv)
     import pocketsphinx
 
@@ -68,13 +71,16 @@ def main(argv: list[str] | None = None) -> int:
         prepared.append((A._pcm16(audio)[0].tobytes(), tokens))
     settings = {"fast first try": A._FAST, "fallback": A._WIDE_BEAMS}
     phones: dict[str, list] = {}
+    report: dict = {"clips": len(data), "corpus_step": args.corpus_step, "audio_seconds": round(audio_s, 1),
+                    "load_average": [round(x, 1) for x in os.getloadavg()], "cpu_s_per_audio_s": {}, "align": {}}  # fmt: skip
     for name, config in settings.items():
         decoder = pocketsphinx.Decoder(lm=None, bestpath=False, loglevel="FATAL", **config)
         for word, pron in words.added.items():
             decoder.add_word(word, " ".join(pron), True)
         t0 = time.process_time()
         phones[name] = [phone_passes(decoder, pcm, tokens) for pcm, tokens in prepared]
-        print(f"{name}: {(time.process_time() - t0) / audio_s:.4f} CPU s per audio s")
+        report["cpu_s_per_audio_s"][name] = round((time.process_time() - t0) / audio_s, 4)
+        print(f"{name}: {report['cpu_s_per_audio_s'][name]:.4f} CPU s per audio s")
     diffs, variants, lost = [], 0, 0
     for a, b in zip(*phones.values(), strict=True):
         if a is None or b is None:  # align() would go on to the fallback
@@ -86,6 +92,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"phone boundaries: mean {np.mean(diffs):.1f} ms, p95 {np.percentile(diffs, 95):.0f} ms, max "
           f"{max(diffs):.0f} ms over the {len(data) - variants - lost} clips with the same phones; {variants} chose "
           f"another pronunciation variant or pause, {lost} lost the path")  # fmt: skip
+    report["boundaries_ms"] = {"mean": round(float(np.mean(diffs)), 1), "p95": round(float(np.percentile(diffs, 95))),
+                               "max": round(max(diffs))}  # fmt: skip
+    report |= {"same_phones": len(data) - variants - lost, "other_variant_or_pause": variants, "lost_path": lost}
     fast = A._FAST
     for name, first in (("fast first try", fast), ("fallback settings first", A._WIDE_BEAMS)):
         A._FAST = first
@@ -93,7 +102,11 @@ def main(argv: list[str] | None = None) -> int:
         results = [A.align(audio, text) for audio, text in data]
         fits = [r.fit for r in results if r.ok]
         print(f"align() with the {name}: {len(fits)}/{len(data)} clips aligned, mean fit {np.mean(fits):.2f}")
+        report["align"][name] = {"aligned": len(fits), "mean_fit": round(float(np.mean(fits)), 2)}
     A._FAST = fast
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
     return 0
 
 
