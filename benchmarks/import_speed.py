@@ -1,6 +1,6 @@
 """CPU per video frame of ``speechmesh import-video`` (decode, audio, tracking, targets), on one core.
 
-    .venv/bin/python benchmarks/import_speed.py --clips 40 --json docs/results/import_speed.json
+    .venv/bin/python benchmarks/import_speed.py --clips 40 --write docs/benchmarks.md
 
 Imports ``--clips`` GRID clips (every 20th of ../shared/video/grid_s1, so not one speaker's first takes only)
 into a temporary folder with the process pinned to one core, and divides the process's CPU time (all its

@@ -37,7 +37,7 @@ NOT_MEASURED = {
     ("docs/reliability.md", "Limits"): "the server settings' defaults and the HTTP statuses they answer with",
 }
 
-RESULTS_REF = re.compile(r"results: ((?:`docs/results/[\w.-]+\.json`(?:, )?)+)")
+RESULTS_REF = re.compile(r"results:\s+((?:`docs/results/[\w.-]+\.json`(?:,\s+)?)+)")  # may wrap lines
 RESULTS_PATH = re.compile(r"docs/results/[\w.-]+\.json")
 NUMBER = re.compile(r"(?<![\w.,])([+\-−]?)(\d{1,3}(?:,\d{3})+|\d+)(\.\d+)?(?:[eE]([+\-−]?\d+))?(?![\w])")
 
