@@ -77,6 +77,7 @@ def main() -> int:
     args = ap.parse_args()
 
     from speechmesh.pipeline import AnimateRequest, Pipeline, PipelineSettings
+    from speechmesh.server.pool import PoolSettings
 
     path, described = model_dir(args.model_dir)
     before = machine()
@@ -105,7 +106,7 @@ def main() -> int:
             print(threads, b, {k: f"{r[k][0]:.1f}/s x{x:.2f} (mean batch {r[k][1]:.1f})" for k, x in ratios.items()},
                   flush=True)  # fmt: skip
     report = {"model": described, "clips": len(prepared), "mean_audio_s": round(statistics.mean(p.audio.duration
-              for p in prepared), 1), "equal_clip_s": round(middle.audio.duration, 1), "max_padding": 0.2,
+              for p in prepared), 1), "equal_clip_s": round(middle.audio.duration, 1), "max_padding": PoolSettings().max_batch_padding,
               "machine_start": before, "machine_end": machine(), "rows": rows}  # fmt: skip
     lines = [
         f"## {TITLE}",

@@ -68,7 +68,8 @@ def measure(name: str, model: Path, wanted: list[Path]) -> dict:
     grpc_port = free_port()
     args = ["--port", str(free_port()), "--grpc-port", str(grpc_port), "--model-dir", str(model), "--workers", "1",
             "--prepare-mode", "thread", "--max-batch-wait", "0"]  # fmt: skip
-    proc, _ = start_serve(args, Path(f"/tmp/speechmesh-bench-streaming-offline-{name.replace(' ', '_')}.log"))
+    log = Path(tempfile.gettempdir()) / f"speechmesh-bench-streaming-offline-{model.name}.log"
+    proc, _ = start_serve(args, log)
     try:
         with grpc.insecure_channel(f"127.0.0.1:{grpc_port}") as channel:
             grpc.channel_ready_future(channel).result(timeout=120)
