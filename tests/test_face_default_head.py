@@ -183,3 +183,13 @@ def test_generation_is_deterministic_and_matches_committed_file(tmp_path) -> Non
     assert again.landmarks == default_template().landmarks
     for name, idx in default_template().regions.items():
         assert np.array_equal(again.regions[name], idx), name
+
+
+def test_regeneration_command_lives_in_default(tmp_path, monkeypatch, capsys) -> None:
+    """``python -m speechmesh.face.default --out PATH`` writes the head (head.py no longer imports default.py)."""
+    import speechmesh.face.default as default
+
+    monkeypatch.setattr(default, "generate_default_template", default_template)  # the real build takes ~30 s
+    assert default.main(["--out", str(tmp_path / "head.npz")]) == 0
+    assert Template.load(tmp_path / "head.npz").basis_names == default_template().basis_names
+    assert "head.npz" in capsys.readouterr().out

@@ -9,7 +9,8 @@ import torch
 from speechmesh.errors import ModelDirError, UnknownStyleError
 from speechmesh.model import JointAudioTextModel, ModelConfig, count_parameters, tensor_fusion
 from speechmesh.modeldir import ModelCard, load_model_dir, save_model_dir
-from speechmesh.onnx_export import OnnxRunner, export_onnx, parity_check
+from speechmesh.onnx_export import OnnxRunner, export_onnx
+from speechmesh.onnx_parity import parity_check
 from speechmesh.styles import style_vector
 
 

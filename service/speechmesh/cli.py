@@ -49,7 +49,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_export_onnx(args: argparse.Namespace) -> int:
-    from .onnx_export import export_onnx, parity_check
+    from .onnx_export import export_onnx
+    from .onnx_parity import parity_check
 
     path = export_onnx(args.model_dir, args.out)
     err = parity_check(args.model_dir, path)

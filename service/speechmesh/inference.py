@@ -15,6 +15,7 @@ import torch
 from .features import ClipFeatures
 from .model import JointAudioTextModel
 from .modeldir import CARD_FILE, ONNX_FILE, WEIGHTS_FILE, ModelCard, load_model_dir
+from .onnx_export import DEFAULT_PROVIDERS, OnnxRunner, export_onnx
 
 Engine = Literal["onnx", "torch"]
 
@@ -76,8 +77,6 @@ class Predictor:
         self.engine = engine
         self._onnx = None
         if engine == "onnx":
-            from .onnx_export import DEFAULT_PROVIDERS, OnnxRunner, export_onnx
-
             onnx_path = Path(model_dir) / ONNX_FILE
             if not onnx_path.is_file():
                 onnx_path = onnx_cache_path(model_dir)

@@ -96,23 +96,3 @@ class OnnxRunner:
             "text_present": text_present.astype(np.float32),
         }
         return self.session.run(OUTPUT_NAMES, {k: v for k, v in feeds.items() if k in self.inputs})[0]
-
-
-def parity_check(model_dir: str | Path, onnx_path: str | Path, frames: tuple[int, ...] = (37, 120)) -> float:
-    """Max abs difference between torch and ONNX Runtime on a random padded batch of two lengths."""
-    from .inference import BatchInputs, run_torch
-
-    model, _ = load_model_dir(model_dir)
-    cfg = model.cfg
-    rng = np.random.default_rng(0)
-    t = max(frames)
-    batch = BatchInputs(
-        mel=(rng.standard_normal((len(frames), t, cfg.n_mels)) * 20 - 40).astype(np.float32),
-        text=rng.standard_normal((len(frames), t, cfg.text_dim)).astype(np.float32),
-        style=np.full((len(frames), cfg.n_styles), 1.0 / cfg.n_styles, np.float32),
-        lengths=np.array(frames, np.int64),
-        text_present=np.ones(len(frames), np.float32),
-    )
-    ref = run_torch(model, batch)
-    got = OnnxRunner(onnx_path)(batch.mel, batch.text, batch.style, batch.lengths, batch.text_present)
-    return float(np.abs(ref - got).max())

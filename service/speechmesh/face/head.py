@@ -10,20 +10,18 @@ spheres. The 52 ARKit blendshapes are displacement fields evaluated at the verti
 Coordinates: Y up, face looking along +Z, metres, origin near the centre of the head; the avatar's own left is
 +X (ARKit's face anchor convention), so ``eyeBlinkLeft`` closes the eye at +X.
 
-Regenerate the committed template with ``python -m speechmesh.face.head --out service/speechmesh/assets/default_head.npz``.
+Regenerate the committed template with ``python -m speechmesh.face.default --out service/speechmesh/assets/default_head.npz``
+(the command lives in :mod:`speechmesh.face.default`, which builds on this module, so this one imports nothing above it).
 """
 
 from __future__ import annotations
 
-import argparse
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 from skimage.measure import marching_cubes
 
 from . import sdf
-from .template import Template
 
 DEG = np.pi / 180.0
 
@@ -559,14 +557,3 @@ def head_landmarks(rig: HeadRig) -> dict[str, int]:
         lat_lo = 0.35 * np.abs(theta - th_up) / DEG
         marks[f"lower_lid_{tag}"] = pick(ring & (phi < 0.5 * (up_m + lo_m)), -np.abs(phi - lo_m) / DEG - lat_lo)
     return marks
-
-
-if __name__ == "__main__":  # pragma: no cover - exercised by hand and by the regeneration test through generate()
-    parser = argparse.ArgumentParser(description="Generate speechmesh's default head template.")
-    parser.add_argument("--out", type=Path, required=True)
-    args = parser.parse_args()
-    from .default import generate_default_template
-
-    tpl: Template = generate_default_template()
-    tpl.save(args.out)
-    print(f"wrote {args.out} ({tpl.n_vertices} vertices, {len(tpl.faces)} faces, {len(tpl.basis_names)} shapes)")
