@@ -195,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         ),
         *recipe(card, t),
         f"- Adam, learning rate {t.get('lr')}, batch {t.get('batch_size')}, MSE, seed {t.get('seed')}; modality dropout "
-        f"{card.config.text_dropout} (the same model serves requests without a transcript).",
+        f"{t.get('text_dropout')} (the same model serves requests without a transcript).",
         f"- Budget: {t.get('epochs')} epochs of the paper's 100 in {fmt(t.get('seconds', 0) / 3600, 2)} h on one CPU core "
         f"(2-core machine, shared); best validation loss {fmt(t.get('best_val_loss'), 6)} at epoch {t.get('best_epoch')}."
         + (f" {args.budget_note}" if args.budget_note else ""),

@@ -2,16 +2,31 @@
 
 from __future__ import annotations
 
+import inspect
+import re
+from dataclasses import MISSING, fields
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 
 from speechmesh.errors import ModelDirError, UnknownStyleError
-from speechmesh.model import JointAudioTextModel, ModelConfig, count_parameters, tensor_fusion
+from speechmesh.model import (
+    AudioOnly,
+    ConcatFusion,
+    JointAudioTextModel,
+    ModelConfig,
+    TensorFusion,
+    TextOnly,
+    count_parameters,
+    tensor_fusion,
+)
 from speechmesh.modeldir import ModelCard, load_model_dir, save_model_dir
 from speechmesh.onnx_export import OnnxRunner, export_onnx
 from speechmesh.onnx_parity import parity_check
 from speechmesh.styles import style_vector
+from speechmesh.training import TrainSettings
 
 
 def lstm_params(inp: int, hidden: int) -> int:
@@ -115,7 +130,7 @@ def test_style_changes_the_output_and_mixes_are_convex():
 
 def test_model_overfits_one_sequence():
     torch.manual_seed(0)
-    cfg = ModelConfig(text_dim=32, n_styles=1, output_dim=8, text_dropout=0.0)
+    cfg = ModelConfig(text_dim=32, n_styles=1, output_dim=8)
     model = JointAudioTextModel(cfg)
     t = 80
     mel, text, style, lens, present = random_batch(cfg, [t], seed=1)
@@ -161,3 +176,76 @@ def test_onnx_providers_are_configurable_and_a_missing_one_says_what_to_install(
     assert runner.session.get_providers() == ["CPUExecutionProvider"]
     with pytest.raises(ModelDirError, match="CUDAExecutionProvider.*onnxruntime-gpu"):
         OnnxRunner(onnx_path, providers=["CUDAExecutionProvider", "CPUExecutionProvider"])
+
+
+BUNDLED = Path(__file__).resolve().parents[1] / "service" / "speechmesh" / "models" / "default"
+
+
+def test_the_bundled_model_loads_and_gives_the_outputs_it_gave_before_the_config_split():
+    """tests/data/default_model_forward.npz: the bundled model's output on this fixed input, saved before the
+    architecture config lost its training-only keys and the fusion became a module (the same weights, same keys)."""
+    model, card = load_model_dir(BUNDLED)
+    cfg = model.cfg
+    assert card.training["text_dropout"] == 0.3  # the old card's config key, now where training settings live
+    rng = np.random.default_rng(0)
+    lengths = np.array([40, 25], np.int64)
+    mel = (rng.standard_normal((2, 40, cfg.n_mels)) * 20 - 40).astype(np.float32)
+    text = rng.standard_normal((2, 40, cfg.text_dim)).astype(np.float32)
+    style = np.full((2, cfg.n_styles), 1.0 / cfg.n_styles, np.float32)
+    style[1] = 0
+    style[1, 2] = 1
+    present = np.array([1.0, 0.0], np.float32)
+    with torch.no_grad():
+        out = model(*(torch.from_numpy(a) for a in (mel, text, style, lengths, present))).numpy()
+    ref = np.load(Path(__file__).parent / "data" / "default_model_forward.npz")["output"]
+    np.testing.assert_allclose(out, ref, atol=1e-5)
+
+
+@pytest.mark.parametrize(("field", "value", "says"), [
+    ("fusion", "Tensor", "fusion must be one of 'tensor', 'concat'"),  # trained the concat variant before
+    ("modalities", "audio+video", "modalities must be one of"),
+    ("n_mels", 0, "n_mels must be a positive integer"),
+    ("output_dim", 3.5, "output_dim must be a positive integer"),
+    ("decoder_lstm_layers", True, "decoder_lstm_layers must be a positive integer"),
+    ("conv_kernel", 4, "conv_kernel must be odd"),
+    ("conv_dilations", (1, 0), "conv_dilations must be positive integers"),
+    ("phone_dim", -1, "phone_dim must be a non-negative integer"),
+    ("phone_dim", 400, "cannot exceed text_dim"),
+    ("leaky_slope", -0.2, "leaky_slope must be a number in"),
+])  # fmt: skip
+def test_config_rejects_bad_values_saying_which_and_why(field, value, says):
+    with pytest.raises(ValueError, match=re.escape(says)):
+        ModelConfig(**{field: value})
+    with pytest.raises(ValueError, match=re.escape(says)):
+        ModelConfig.from_dict({field: value})
+
+
+def test_training_only_keys_live_in_the_training_settings_and_old_files_still_read():
+    assert "text_dropout" not in {f.name for f in fields(ModelConfig)}
+    assert ModelConfig.from_dict({"text_dropout": 0.3, "conv_dilations": [1, 2]}) == ModelConfig(conv_dilations=(1, 2))
+    assert TrainSettings().text_dropout == 0.3
+    old = TrainSettings(model={"text_dropout": 0.1, "fusion": "concat"})  # a settings file from before the split
+    assert old.text_dropout == 0.1 and old.model == {"fusion": "concat"}
+    for bad in (1.0, -0.1, "0.3"):
+        with pytest.raises(ValueError, match="text_dropout must be a probability in"):
+            TrainSettings(text_dropout=bad)
+
+
+@pytest.mark.parametrize(("variant", "fusion"), [
+    ({}, TensorFusion), ({"fusion": "concat"}, ConcatFusion), ({"modalities": "audio"}, AudioOnly),
+    ({"modalities": "text"}, TextOnly),
+])  # fmt: skip
+def test_the_fusion_is_chosen_once_and_adds_no_state(variant, fusion):
+    cfg = ModelConfig(text_dim=8, n_styles=2, output_dim=4, **variant)
+    model = JointAudioTextModel(cfg)
+    assert type(model.fusion) is fusion
+    assert not any(k.startswith("fusion.") for k in model.state_dict())
+    assert "self.cfg" not in inspect.getsource(JointAudioTextModel.forward)  # no config tests per call
+
+
+def test_every_config_field_has_a_default_and_a_comment():
+    source = inspect.getsource(ModelConfig).splitlines()
+    for f in fields(ModelConfig):
+        assert f.default is not MISSING, f.name
+        (line,) = [s for s in source if s.strip().startswith(f"{f.name}:")]
+        assert "  # " in line, f"ModelConfig.{f.name} has no comment saying what it is"

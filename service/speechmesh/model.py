@@ -27,32 +27,72 @@ from torch.nn import functional as F
 
 Modalities = Literal["audio+text", "audio", "text"]
 Fusion = Literal["tensor", "concat"]
+MODALITIES: tuple[str, ...] = ("audio+text", "audio", "text")
+FUSIONS: tuple[str, ...] = ("tensor", "concat")
+
+# Keys older model cards keep in their architecture config that are training settings (training.TrainSettings);
+# read and set aside, so that every shipped model.json still loads.
+TRAINING_ONLY_KEYS: tuple[str, ...] = ("text_dropout",)
 
 
 @dataclass
 class ModelConfig:
-    """Every dimension of the network; defaults are the paper's (with a 384-d MiniLM text model)."""
+    """Every dimension of the network, and nothing about how it is trained; defaults are the paper's (with a
+    384-d MiniLM text model). ``training.TrainSettings`` holds the training side (e.g. modality dropout)."""
 
-    n_mels: int = 128
+    n_mels: int = 128  # mel bands per audio frame (the input's last axis)
     text_dim: int = 384  # per-frame text input: word vectors (GPT-2 small: 768), then phone_dim phone shares
     phone_dim: int = 0  # the last columns of the text input: phone identity and timing (text_features.PHONES)
     n_styles: int = 6  # one-hot speaking styles (the paper's six BIWI training subjects)
     output_dim: int = 52  # 3V for vertex offsets (BIWI: 70110), K for basis weights
-    conv_channels: int = 128
-    conv_kernel: int = 3
-    conv_dilations: tuple[int, ...] = (1, 2, 4, 8)
+    conv_channels: int = 128  # filters of each dilated temporal convolution (the paper's 128)
+    conv_kernel: int = 3  # frames each convolution spans (odd, so that the output keeps the input's length)
+    conv_dilations: tuple[int, ...] = (1, 2, 4, 8)  # one residual convolution per dilation, in order
     audio_dim: int = 128  # FC after the style concatenation: H^a
-    text_hidden: int = 128
-    text_dim_out: int = 64  # FC and LSTM: H^l
-    decoder_dim: int = 128
-    decoder_lstm_hidden: int = 128
-    decoder_lstm_layers: int = 2
+    text_hidden: int = 128  # the text branch's first FC
+    text_dim_out: int = 64  # the text branch's second FC and LSTM: H^l
+    decoder_dim: int = 128  # the decoder's FC on the fused features
+    decoder_lstm_hidden: int = 128  # units per direction of each decoder BiLSTM
+    decoder_lstm_layers: int = 2  # stacked decoder BiLSTMs
     leaky_slope: float = 0.01  # PyTorch's LeakyReLU default; the paper does not state one
-    modalities: Modalities = "audio+text"
-    fusion: Fusion = "tensor"
-    # Modality dropout: the chance, per training sequence, that the text branch is blanked so the same
-    # model also serves requests without a transcript.
-    text_dropout: float = 0.3
+    modalities: Modalities = "audio+text"  # ablation: which branches exist ("audio" or "text" drops the other)
+    fusion: Fusion = "tensor"  # how the two branches meet: the paper's outer product, or a plain concatenation
+
+    def __post_init__(self) -> None:
+        problems = []
+        if self.modalities not in MODALITIES:
+            problems.append(f"modalities must be one of {', '.join(map(repr, MODALITIES))}, got {self.modalities!r}")
+        if self.fusion not in FUSIONS:
+            problems.append(f"fusion must be one of {', '.join(map(repr, FUSIONS))}, got {self.fusion!r}")
+        for name in ("n_mels", "text_dim", "n_styles", "output_dim", "conv_channels", "conv_kernel", "audio_dim",
+                     "text_hidden", "text_dim_out", "decoder_dim", "decoder_lstm_hidden", "decoder_lstm_layers"):  # fmt: skip
+            value = getattr(self, name)
+            if not _is_int(value) or value < 1:
+                problems.append(f"{name} must be a positive integer, got {value!r}")
+        if not _is_int(self.phone_dim) or self.phone_dim < 0:
+            problems.append(f"phone_dim must be a non-negative integer, got {self.phone_dim!r}")
+        elif _is_int(self.text_dim) and self.phone_dim > self.text_dim:
+            problems.append(
+                f"phone_dim ({self.phone_dim}) cannot exceed text_dim ({self.text_dim}): they are its last columns"
+            )
+        if _is_int(self.conv_kernel) and self.conv_kernel % 2 == 0:
+            problems.append(
+                f"conv_kernel must be odd (an even one would shift and shorten the frames), got {self.conv_kernel}"
+            )
+        if isinstance(self.conv_dilations, (str, bytes)) or not all(
+            _is_int(d) and d >= 1 for d in _iterable(self.conv_dilations)
+        ):
+            problems.append(f"conv_dilations must be positive integers, got {self.conv_dilations!r}")
+        else:
+            self.conv_dilations = tuple(self.conv_dilations)
+        if (
+            isinstance(self.leaky_slope, bool)
+            or not isinstance(self.leaky_slope, (int, float))
+            or not (0 <= self.leaky_slope <= 1)
+        ):
+            problems.append(f"leaky_slope must be a number in [0, 1], got {self.leaky_slope!r}")
+        if problems:
+            raise ValueError("invalid model config: " + "; ".join(problems) + ".")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -61,17 +101,17 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
+        """The config from a model card's ``config``; training-only keys of older cards are ignored."""
+        d = {k: v for k, v in d.items() if k not in TRAINING_ONLY_KEYS}
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"unknown model config fields: {', '.join(unknown)}")
-        d = dict(d)
-        if "conv_dilations" in d:
-            d["conv_dilations"] = tuple(d["conv_dilations"])
-        return cls(**d)
+        return cls(**d)  # __post_init__ turns the card's list of dilations back into a tuple
 
     @property
     def fused_dim(self) -> int:
+        """Features per frame that the decoder takes from the fusion."""
         if self.modalities == "audio":
             return self.audio_dim
         if self.modalities == "text":
@@ -79,6 +119,17 @@ class ModelConfig:
         if self.fusion == "tensor":
             return (self.audio_dim + 1) * (self.text_dim_out + 1)
         return self.audio_dim + self.text_dim_out
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _iterable(value: object) -> tuple:
+    try:
+        return tuple(value)  # type: ignore[arg-type]
+    except TypeError:
+        return (None,)
 
 
 def sequence_mask(lengths: torch.Tensor, max_len: int) -> torch.Tensor:
@@ -116,15 +167,15 @@ class AudioEncoder(nn.Module):
         self.fc = nn.Linear(cfg.conv_channels + cfg.n_styles, cfg.audio_dim)
 
     def forward(self, mel: torch.Tensor, style: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        m = mask.unsqueeze(-1)
+        m = mask.unsqueeze(-1)  # B × T × 1
         x = self.input(mel) * m  # B × T × C
-        h = x.transpose(1, 2)
-        mc = m.transpose(1, 2)
+        h = x.transpose(1, 2)  # B × C × T: Conv1d's layout
+        mc = m.transpose(1, 2)  # B × 1 × T
         for conv in self.convs:
-            h = (h + F.leaky_relu(conv(h), self.slope)) * mc
-        h = h.transpose(1, 2)
-        style_frames = style.unsqueeze(1).expand(-1, h.shape[1], -1)
-        return self.fc(torch.cat([h, style_frames], dim=-1)) * m
+            h = (h + F.leaky_relu(conv(h), self.slope)) * mc  # B × C × T
+        h = h.transpose(1, 2)  # B × T × C
+        style_frames = style.unsqueeze(1).expand(-1, h.shape[1], -1)  # B × T × S
+        return self.fc(torch.cat([h, style_frames], dim=-1)) * m  # B × T × (C+S) → B × T × A
 
 
 class TextEncoder(nn.Module):
@@ -138,9 +189,9 @@ class TextEncoder(nn.Module):
         self.slope = cfg.leaky_slope
 
     def forward(self, text: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        h = self.fc2(F.leaky_relu(self.fc1(text), self.slope))
-        h, _ = self.lstm(h)  # forward in time only: padding at the end cannot reach valid frames
-        return h * mask.unsqueeze(-1)
+        h = self.fc2(F.leaky_relu(self.fc1(text), self.slope))  # B × T × D → B × T × text_hidden → B × T × L
+        h, _ = self.lstm(h)  # B × T × L; forward in time only: padding at the end cannot reach valid frames
+        return h * mask.unsqueeze(-1)  # B × T × L
 
 
 class BiLSTM(nn.Module):
@@ -152,9 +203,9 @@ class BiLSTM(nn.Module):
         self.backward_lstm = nn.LSTM(input_size, hidden, batch_first=True)
 
     def forward(self, x: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
-        fwd, _ = self.forward_lstm(x)
-        bwd, _ = self.backward_lstm(reverse_within_length(x, lengths))
-        return torch.cat([fwd, reverse_within_length(bwd, lengths)], dim=-1)
+        fwd, _ = self.forward_lstm(x)  # B × T × H
+        bwd, _ = self.backward_lstm(reverse_within_length(x, lengths))  # B × T × H, each sequence reversed
+        return torch.cat([fwd, reverse_within_length(bwd, lengths)], dim=-1)  # B × T × 2H
 
 
 class Decoder(nn.Module):
@@ -168,22 +219,68 @@ class Decoder(nn.Module):
         self.fc_out = nn.Linear(2 * cfg.decoder_lstm_hidden, cfg.output_dim)
 
     def forward(self, fused: torch.Tensor, lengths: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        h = self.fc_in(fused)
+        h = self.fc_in(fused)  # B × T × F → B × T × decoder_dim
         for lstm in self.lstms:
-            h = lstm(h, lengths)
-        return self.fc_out(h) * mask.unsqueeze(-1)
+            h = lstm(h, lengths)  # B × T × 2·decoder_lstm_hidden
+        return self.fc_out(h) * mask.unsqueeze(-1)  # B × T × O
 
 
 def tensor_fusion(audio: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
     """[H^a; 1] ⊗ [H^l; 1] per frame (eq. 2), flattened: B × T × (A+1)(L+1)."""
-    ones = audio.new_ones(*audio.shape[:-1], 1)
-    a = torch.cat([audio, ones], dim=-1)
-    t = torch.cat([text, ones], dim=-1)
-    return (a.unsqueeze(-1) * t.unsqueeze(-2)).flatten(-2)
+    ones = audio.new_ones(*audio.shape[:-1], 1)  # B × T × 1
+    a = torch.cat([audio, ones], dim=-1)  # B × T × (A+1)
+    t = torch.cat([text, ones], dim=-1)  # B × T × (L+1)
+    return (a.unsqueeze(-1) * t.unsqueeze(-2)).flatten(-2)  # B × T × (A+1) × (L+1) → B × T × (A+1)(L+1)
+
+
+# The fusions: how H^a (B × T × A, or None without audio), H^l (B × T × L, or None without text) and the style
+# (B × S) become the decoder's B × T × cfg.fused_dim input. None has parameters, so the choice adds no state.
+
+
+class TensorFusion(nn.Module):
+    """The paper's outer product of the two branches, each with a constant one appended (eq. 2)."""
+
+    def forward(self, audio: torch.Tensor, text: torch.Tensor, style: torch.Tensor) -> torch.Tensor:
+        return tensor_fusion(audio, text)  # B × T × (A+1)(L+1)
+
+
+class ConcatFusion(nn.Module):
+    """Ablation: the two branches side by side."""
+
+    def forward(self, audio: torch.Tensor, text: torch.Tensor, style: torch.Tensor) -> torch.Tensor:
+        return torch.cat([audio, text], dim=-1)  # B × T × (A+L)
+
+
+class AudioOnly(nn.Module):
+    """Ablation without the text branch: H^a alone (it already carries the style)."""
+
+    def forward(self, audio: torch.Tensor, text: None, style: torch.Tensor) -> torch.Tensor:
+        return audio  # B × T × A
+
+
+class TextOnly(nn.Module):
+    """Ablation without the audio branch: H^l with the style appended to every frame."""
+
+    def forward(self, audio: None, text: torch.Tensor, style: torch.Tensor) -> torch.Tensor:
+        style_frames = style.unsqueeze(1).expand(-1, text.shape[1], -1)  # B × T × S
+        return torch.cat([text, style_frames], dim=-1)  # B × T × (L+S)
+
+
+def make_fusion(cfg: ModelConfig) -> nn.Module:
+    """The fusion the config names (validated by ``ModelConfig.__post_init__``)."""
+    if cfg.modalities == "audio":
+        return AudioOnly()
+    if cfg.modalities == "text":
+        return TextOnly()
+    return TensorFusion() if cfg.fusion == "tensor" else ConcatFusion()
 
 
 class JointAudioTextModel(nn.Module):
-    """Fan et al. 2022: audio encoder, text encoder, tensor fusion, BiLSTM decoder."""
+    """Fan et al. 2022: audio encoder, text encoder, tensor fusion, BiLSTM decoder.
+
+    Shapes: B sequences, T frames (padded at the end), M mel bands, D text features, S styles, A = audio_dim,
+    L = text_dim_out, F = cfg.fused_dim, O = output_dim.
+    """
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
@@ -193,34 +290,27 @@ class JointAudioTextModel(nn.Module):
         self.register_buffer("mel_std", torch.ones(cfg.n_mels))
         self.audio_encoder = AudioEncoder(cfg) if cfg.modalities != "text" else None
         self.text_encoder = TextEncoder(cfg) if cfg.modalities != "audio" else None
+        self.fusion = make_fusion(cfg)
         self.decoder = Decoder(cfg)
 
     def forward(
         self,
-        mel: torch.Tensor,
-        text: torch.Tensor,
-        style: torch.Tensor,
-        lengths: torch.Tensor,
-        text_present: torch.Tensor,
+        mel: torch.Tensor,  # B × T × M, dB
+        text: torch.Tensor,  # B × T × D
+        style: torch.Tensor,  # B × S, a one-hot or a convex mix
+        lengths: torch.Tensor,  # B, int64: each sequence's frames
+        text_present: torch.Tensor,  # B, 0 or 1
     ) -> torch.Tensor:
         """All inputs batch-first; ``text_present`` (B, 0 or 1) blanks H^l for requests without words."""
-        mask = sequence_mask(lengths, mel.shape[1])
-        parts = []
+        mask = sequence_mask(lengths, mel.shape[1])  # B × T, 1 inside each sequence
+        h_audio = h_text = None
         if self.audio_encoder is not None:
-            norm = (mel - self.mel_mean) / self.mel_std
-            parts.append(self.audio_encoder(norm, style, mask))
+            norm = (mel - self.mel_mean) / self.mel_std  # B × T × M
+            h_audio = self.audio_encoder(norm, style, mask)  # B × T × A
         if self.text_encoder is not None:
-            h_text = self.text_encoder(text, mask) * text_present.view(-1, 1, 1)
-            parts.append(h_text)
-        if self.cfg.modalities == "audio":
-            fused = parts[0]
-        elif self.cfg.modalities == "text":
-            fused = torch.cat([parts[0], style.unsqueeze(1).expand(-1, mel.shape[1], -1)], dim=-1)
-        elif self.cfg.fusion == "tensor":
-            fused = tensor_fusion(parts[0], parts[1])
-        else:
-            fused = torch.cat(parts, dim=-1)
-        return self.decoder(fused, lengths, mask)
+            h_text = self.text_encoder(text, mask) * text_present.view(-1, 1, 1)  # B × T × L
+        fused = self.fusion(h_audio, h_text, style)  # B × T × F
+        return self.decoder(fused, lengths, mask)  # B × T × O
 
     def set_mel_statistics(self, mean: torch.Tensor, std: torch.Tensor) -> None:
         self.mel_mean.copy_(mean)

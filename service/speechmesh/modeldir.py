@@ -14,7 +14,7 @@ from typing import Any
 from safetensors.torch import load_file, save_file
 
 from .errors import ModelDirError
-from .model import JointAudioTextModel, ModelConfig
+from .model import TRAINING_ONLY_KEYS, JointAudioTextModel, ModelConfig
 
 CARD_FORMAT = "speechmesh-model/1"
 WEIGHTS_FILE = "model.safetensors"
@@ -47,7 +47,13 @@ class ModelCard:
         d = dict(d)
         if d.pop("format", CARD_FORMAT) != CARD_FORMAT:
             raise ModelDirError(f"model.json is not a {CARD_FORMAT} card")
-        d["config"] = ModelConfig.from_dict(d["config"])
+        config = dict(d["config"])
+        training = dict(d.get("training") or {})
+        for key in TRAINING_ONLY_KEYS:  # older cards kept training settings in the architecture config
+            if key in config:
+                training.setdefault(key, config.pop(key))
+        d["config"] = ModelConfig.from_dict(config)
+        d["training"] = training
         return cls(**d)
 
 

@@ -42,6 +42,9 @@ class TrainSettings:
     fps: float = 25.0
     text_model: str = "minilm"
     model: dict = field(default_factory=dict)  # ModelConfig overrides, e.g. {"modalities": "audio"}
+    # Modality dropout: the chance, per training sequence, that the text branch is blanked so the same model
+    # also serves requests without a transcript. (Older settings files set it in ``model``; still read there.)
+    text_dropout: float = 0.3
     val_split: str = "val"  # one split name, or several joined by commas (e.g. "val,val_real")
     patience: int = 0  # stop after this many epochs without a better validation loss (0: never)
     model_id: str = "speechmesh-model"
@@ -60,6 +63,15 @@ class TrainSettings:
     # Start from this model directory's weights (warm start): layers of the same shape are copied, new
     # text-input columns start at zero, and a new style starts as the mean of the old ones.
     init_from: str | None = None
+
+    def __post_init__(self) -> None:
+        if "text_dropout" in self.model:  # where settings files before the split put it
+            model = dict(self.model)
+            self.text_dropout = model.pop("text_dropout")
+            self.model = model
+        dropout = self.text_dropout
+        if isinstance(dropout, bool) or not isinstance(dropout, (int, float)) or not 0 <= dropout < 1:
+            raise ValueError(f"text_dropout must be a probability in [0, 1), got {dropout!r}.")
 
     @classmethod
     def from_file(cls, path: str | Path, **overrides: object) -> TrainSettings:
@@ -344,7 +356,7 @@ def train(
         started = time.perf_counter()
         model.train()
         order = rng.permutation(len(train_items))
-        drop = rng.random(len(train_items)) < cfg.text_dropout
+        drop = rng.random(len(train_items)) < settings.text_dropout
         losses = []
         bar = tqdm(range(0, len(order), settings.batch_size), desc=f"epoch {epoch}/{settings.epochs}",
                    unit="batch", file=sys.stderr, leave=False)  # fmt: skip
@@ -408,6 +420,7 @@ def training_summary(spec: str, settings: TrainSettings, train_items, val_items,
         "seconds": round(state["seconds"], 1),
         "lr": settings.lr,
         "batch_size": settings.batch_size,
+        "text_dropout": settings.text_dropout,
         "lip_gap_weight": settings.lip_gap_weight,
         "phone_features": settings.phone_features,
         "closure_weight": settings.closure_weight,
