@@ -685,6 +685,33 @@ def test_avatar_errors_say_what_to_fix(grid, ict):
         encode(weights_animation(grid), "glb", avatar_glb=write_glb(doc, binary))
 
 
+def test_one_glb_reader_gives_the_importer_and_the_avatar_exporter_the_same_targets(grid, tmp_path):
+    """Names on the first primitive's extras, or none: load_gltf and animate_avatar read them the same way."""
+    from speechmesh.exporters import avatar as avatar_exporter
+    from speechmesh.exporters import glb
+    from speechmesh.exporters.glb import write_glb
+    from speechmesh.face import avatars
+
+    assert glb.read_glb is avatars.read_glb and avatar_exporter.morph_meshes is avatars.morph_meshes
+    doc, binary = read_glb(encode(weights_animation(grid), "glb").data)
+    names = doc["meshes"][0].pop("extras")["targetNames"]
+    doc["meshes"][0]["primitives"][0]["extras"] = {"targetNames": names}
+    (tmp_path / "prim.glb").write_bytes(write_glb(doc, binary))
+    anim = weights_animation(grid)
+    enc = encode(anim, "glb", avatar_glb=(tmp_path / "prim.glb").read_bytes())
+    assert list(enc.metadata["meshes"][0]["targets"]) == names == avatars.load_gltf(tmp_path / "prim.glb").basis_names
+
+    del doc["meshes"][0]["primitives"][0]["extras"]
+    (tmp_path / "unnamed.glb").write_bytes(write_glb(doc, binary))
+    enc = encode(anim, "glb", avatar_glb=(tmp_path / "unnamed.glb").read_bytes())
+    assert enc.metadata["unmatched_targets"] == ["target_0", "target_1", "target_2"]  # animated, nothing matched
+    with pytest.raises(TemplateError, match="no matching extras.targetNames"):  # a template needs the names
+        avatars.load_gltf(tmp_path / "unnamed.glb")
+    (tmp_path / "cut.glb").write_bytes((tmp_path / "prim.glb").read_bytes()[:-8])
+    with pytest.raises(TemplateError, match=r"the avatar file .*cut\.glb is truncated"):
+        avatars.load_gltf(tmp_path / "cut.glb")
+
+
 def test_default_head_glb_carries_its_own_colours(node, tmp_path):
     """Eyes, teeth and the dark inner mouth in COLOR_0, so any glTF viewer shows them; plain rigs get none."""
     from speechmesh.face.default import default_template

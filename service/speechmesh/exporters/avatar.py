@@ -1,8 +1,9 @@
 """Animate a user's own avatar: their .glb back, unchanged, plus one clip that drives its morph targets.
 
-Targets are matched to the animation's weight channels by the Face templates rules
-(:func:`speechmesh.face.names.match_blendshapes`: case, separators and namespaces ignored, ``_L``/``Left`` alike,
-split shapes driven by one channel, merged shapes by the mean of a pair). Unmatched targets keep the mesh's
+The file is read by the one glTF avatar reader, :mod:`speechmesh.face.avatars` (container, meshes, target names;
+``MorphMesh`` and ``morph_meshes`` stay importable from here). Targets are matched to the animation's weight
+channels by the Face templates rules (:func:`speechmesh.face.names.match_blendshapes`: case, separators and
+namespaces ignored, ``_L``/``Left`` alike, split shapes driven by one channel, merged shapes by the mean of a pair). Unmatched targets keep the mesh's
 default weight; they and the channels that drive nothing are listed in the metadata.
 
 Everything already in the file (buffers, materials, skins, other animations, extensions, extras) stays as it
@@ -11,44 +12,17 @@ was: new data is appended to the end of the BIN chunk, new accessors and bufferV
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Any
 
 from ..animation import Animation
 from ..errors import TemplateError
+from ..face.avatars import MorphMesh as MorphMesh  # importable from here, as before the reader was one
+from ..face.avatars import morph_meshes, read_glb
 from ..face.names import match_blendshapes, retarget
 from .base import MEDIA_TYPES, Encoded, base_metadata, clip_keys, require_weights, weight_names
-from .glb import BufferBuilder, read_glb, write_glb
+from .glb import BufferBuilder, write_glb
 
 ANIMATION_NAME = "speechmesh"
-
-
-@dataclass
-class MorphMesh:
-    index: int
-    name: str
-    target_names: list[str]
-    nodes: list[int]
-    defaults: list[float] = field(default_factory=list)
-
-
-def morph_meshes(doc: dict[str, Any]) -> list[MorphMesh]:
-    """Meshes that have morph targets and at least one node using them."""
-    found = []
-    nodes = doc.get("nodes", [])
-    for mi, mesh in enumerate(doc.get("meshes", [])):
-        prims = mesh.get("primitives", [])
-        n = len(prims[0].get("targets", [])) if prims else 0
-        if n == 0:
-            continue
-        names = (mesh.get("extras") or {}).get("targetNames") or (prims[0].get("extras") or {}).get("targetNames")
-        if not isinstance(names, list) or len(names) != n:
-            names = [f"target_{i}" for i in range(n)]  # unnamed: nothing will match, and the metadata says so
-        users = [ni for ni, node in enumerate(nodes) if node.get("mesh") == mi]
-        defaults = mesh.get("weights") or [0.0] * n
-        if users:
-            found.append(MorphMesh(mi, mesh.get("name", f"mesh {mi}"), [str(s) for s in names], users, defaults))
-    return found
 
 
 def _binary_buffer(doc: dict[str, Any], binary: bytes | None) -> bytes:

@@ -1,6 +1,7 @@
-"""The glTF 2.0 binary container: read and write a JSON chunk plus one BIN chunk, and a builder for buffer data.
+"""The glTF 2.0 binary container: write a JSON chunk plus one BIN chunk, and a builder for buffer data.
 
-Kept apart from the animation exporter because retargeting a user's avatar reads and rewrites the same container.
+Kept apart from the animation exporter because retargeting a user's avatar rewrites the same container. Reading
+one is :func:`speechmesh.face.avatars.read_glb` (the one glTF avatar reader), re-exported here as ``read_glb``.
 """
 
 from __future__ import annotations
@@ -11,11 +12,10 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import TemplateError
+# The container is read by the one glTF avatar reader (face.avatars); read_glb is importable from here too.
+from ..face.avatars import BIN_CHUNK, JSON_CHUNK, MAGIC
+from ..face.avatars import read_glb as read_glb
 
-MAGIC = 0x46546C67  # "glTF"
-JSON_CHUNK = 0x4E4F534A
-BIN_CHUNK = 0x004E4942
 ARRAY_BUFFER = 34962
 ELEMENT_ARRAY_BUFFER = 34963
 FLOAT, UNSIGNED_SHORT, UNSIGNED_INT = 5126, 5123, 5125
@@ -36,38 +36,6 @@ def write_glb(doc: dict[str, Any], binary: bytes | None) -> bytes:
         parts += [struct.pack("<II", len(binary) + pad, BIN_CHUNK), binary, b"\0" * pad]
     parts[0] = struct.pack("<III", MAGIC, 2, 12 + sum(len(p) for p in parts))
     return b"".join(parts)  # one copy of the (possibly large) binary
-
-
-def read_glb(data: bytes) -> tuple[dict[str, Any], bytes | None]:
-    """The JSON document and the BIN chunk (or None) of a .glb; a TemplateError says what is wrong with it."""
-    if len(data) < 20:
-        raise TemplateError("the avatar file is too short to be a .glb; upload a binary glTF 2.0 file.")
-    magic, version, length = struct.unpack_from("<III", data, 0)
-    if magic != MAGIC:
-        raise TemplateError("the avatar file is not a binary glTF (.glb); export it from your tool as glTF Binary.")
-    if version != 2:
-        raise TemplateError(f"the avatar file is glTF version {version}; only glTF 2.0 is supported.")
-    if length > len(data):
-        raise TemplateError(f"the avatar file is truncated: its header says {length} bytes, it has {len(data)}.")
-    doc: dict[str, Any] | None = None
-    binary: bytes | None = None
-    offset = 12
-    while offset + 8 <= length:
-        size, kind = struct.unpack_from("<II", data, offset)
-        body = data[offset + 8 : offset + 8 + size]
-        if len(body) < size:
-            raise TemplateError("the avatar file is truncated inside a chunk; export it again.")
-        if kind == JSON_CHUNK and doc is None:
-            try:
-                doc = json.loads(body.decode("utf-8"))
-            except (UnicodeDecodeError, ValueError) as exc:
-                raise TemplateError(f"the avatar file's JSON chunk does not parse: {exc}") from None
-        elif kind == BIN_CHUNK and binary is None:
-            binary = bytes(body)
-        offset += 8 + size
-    if not isinstance(doc, dict):
-        raise TemplateError("the avatar file has no JSON chunk; it is not a valid .glb.")
-    return doc, binary
 
 
 class BufferBuilder:

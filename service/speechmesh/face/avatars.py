@@ -1,10 +1,14 @@
-"""Import users' ARKit-named rigs into templates: glTF/GLB with morph targets, or a folder of OBJs.
+"""speechmesh's one reader of users' glTF avatars, and of ARKit-named rigs as OBJ folders.
+
+Every glTF avatar goes through here: ``speechmesh import-video`` reads one into a :class:`Template`
+(:func:`load_gltf`), and ``speechmesh animate --avatar`` and REST uploads animate one in place (``exporters.encode``
+→ ``exporters.avatar``, which takes :func:`read_glb` and :func:`morph_meshes` from here).
 
 glTF is read by a small reader of our own (JSON + binary buffer + accessors, sparse accessors included), because
-general mesh loaders drop morph targets. The mesh with the most morph targets is used; its primitives are
-concatenated. Target names come from ``mesh.extras.targetNames`` (the de-facto convention) or the first
-primitive's ``extras.targetNames``. Positions are taken in the mesh's own space (node transforms are not
-applied); glTF is metres and Y up by specification.
+general mesh loaders drop morph targets. Target names come from ``mesh.extras.targetNames`` (the de-facto
+convention) or the first primitive's ``extras.targetNames`` (:func:`target_names`). As a template, the mesh with
+the most morph targets is used; its primitives are concatenated. Positions are taken in the mesh's own space
+(node transforms are not applied); glTF is metres and Y up by specification.
 
 Region masks and landmarks are taken from the caller when given, else estimated from the ARKit shapes themselves
 (see :func:`estimate_metadata`).
@@ -16,7 +20,9 @@ import base64
 import json
 import struct
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -31,32 +37,103 @@ _WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
 # glTF
 
 
+MAGIC = 0x46546C67  # "glTF"
+JSON_CHUNK = 0x4E4F534A
+BIN_CHUNK = 0x004E4942
+
+
+def read_glb(data: bytes, what: str = "the avatar file") -> tuple[dict[str, Any], bytes | None]:
+    """The JSON document and the BIN chunk (or None) of a .glb; a TemplateError says what is wrong with it.
+
+    ``what`` names the file in the messages (an upload is "the avatar file").
+    """
+    if len(data) < 20:
+        raise TemplateError(f"{what} is too short to be a .glb; upload a binary glTF 2.0 file.")
+    magic, version, length = struct.unpack_from("<III", data, 0)
+    if magic != MAGIC:
+        raise TemplateError(f"{what} is not a binary glTF (.glb); export it from your tool as glTF Binary.")
+    if version != 2:
+        raise TemplateError(f"{what} is glTF version {version}; only glTF 2.0 is supported.")
+    if length > len(data):
+        raise TemplateError(f"{what} is truncated: its header says {length} bytes, it has {len(data)}.")
+    doc: dict[str, Any] | None = None
+    binary: bytes | None = None
+    offset = 12
+    while offset + 8 <= length:
+        size, kind = struct.unpack_from("<II", data, offset)
+        body = data[offset + 8 : offset + 8 + size]
+        if len(body) < size:
+            raise TemplateError(f"{what} is truncated inside a chunk; export it again.")
+        if kind == JSON_CHUNK and doc is None:
+            try:
+                doc = json.loads(body.decode("utf-8"))
+            except (UnicodeDecodeError, ValueError) as exc:
+                raise TemplateError(f"{what}'s JSON chunk does not parse: {exc}") from None
+        elif kind == BIN_CHUNK and binary is None:
+            binary = bytes(body)
+        offset += 8 + size
+    if not isinstance(doc, dict):
+        raise TemplateError(f"{what} has no JSON chunk; it is not a valid .glb.")
+    return doc, binary
+
+
 def _read_gltf(path: Path) -> tuple[dict, list[bytes]]:
+    """A .glb or .gltf file's document and its buffers (the BIN chunk, data URIs, files beside it)."""
     raw = path.read_bytes()
     if raw[:4] == b"glTF":
-        if len(raw) < 20:
-            raise TemplateError(f"{path} is a truncated GLB file.")
-        _, _, total = struct.unpack_from("<4sII", raw, 0)
-        offset, doc, bin_chunk = 12, None, b""
-        while offset + 8 <= min(total, len(raw)):
-            length, kind = struct.unpack_from("<II", raw, offset)
-            chunk = raw[offset + 8 : offset + 8 + length]
-            if kind == 0x4E4F534A:  # JSON
-                doc = json.loads(chunk.decode("utf-8"))
-            elif kind == 0x004E4942:  # BIN
-                bin_chunk = chunk
-            offset += 8 + length
-        if doc is None:
-            raise TemplateError(f"{path} is a GLB file without a JSON chunk.")
+        doc, bin_chunk = read_glb(raw, f"the avatar file {path}")
         buffers = []
         for i, buf in enumerate(doc.get("buffers", [])):
-            buffers.append(bin_chunk if i == 0 and "uri" not in buf else _load_uri(path, buf.get("uri", "")))
+            inline = i == 0 and "uri" not in buf
+            buffers.append((bin_chunk or b"") if inline else _load_uri(path, buf.get("uri", "")))
         return doc, buffers
     try:
         doc = json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise TemplateError(f"{path} is neither a GLB nor a glTF JSON file ({exc}).") from None
     return doc, [_load_uri(path, b.get("uri", "")) for b in doc.get("buffers", [])]
+
+
+def target_names(mesh: dict[str, Any]) -> list[str] | None:
+    """A glTF mesh's morph target names, from ``extras.targetNames`` on the mesh or else its first primitive;
+    None when the mesh has no targets or the names are missing or do not count one per target."""
+    prims = mesh.get("primitives") or []
+    n = len(prims[0].get("targets", [])) if prims else 0
+    names = (mesh.get("extras") or {}).get("targetNames")
+    if not names and prims:
+        names = (prims[0].get("extras") or {}).get("targetNames")
+    if n == 0 or not isinstance(names, list) or len(names) != n:
+        return None
+    return [str(s) for s in names]
+
+
+@dataclass
+class MorphMesh:
+    """A mesh of a glTF document with morph targets, and the nodes that show it."""
+
+    index: int
+    name: str
+    target_names: list[str]
+    nodes: list[int]
+    defaults: list[float] = field(default_factory=list)
+
+
+def morph_meshes(doc: dict[str, Any]) -> list[MorphMesh]:
+    """Meshes that have morph targets and at least one node using them (to animate an avatar in place)."""
+    found = []
+    nodes = doc.get("nodes", [])
+    for mi, mesh in enumerate(doc.get("meshes", [])):
+        prims = mesh.get("primitives", [])
+        n = len(prims[0].get("targets", [])) if prims else 0
+        if n == 0:
+            continue
+        # unnamed targets get placeholder names: nothing will match them, and the metadata says so
+        names = target_names(mesh) or [f"target_{i}" for i in range(n)]
+        users = [ni for ni, node in enumerate(nodes) if node.get("mesh") == mi]
+        defaults = mesh.get("weights") or [0.0] * n
+        if users:
+            found.append(MorphMesh(mi, mesh.get("name", f"mesh {mi}"), names, users, defaults))
+    return found
 
 
 def _load_uri(path: Path, uri: str) -> bytes:
@@ -127,8 +204,8 @@ def load_gltf(
     n_targets = len(prims[0].get("targets", []))
     if n_targets == 0:
         raise TemplateError(f"mesh {m.get('name', chosen)!r} in {p} has no morph targets; export it with shape keys.")
-    target_names = (m.get("extras") or {}).get("targetNames") or (prims[0].get("extras") or {}).get("targetNames")
-    if not target_names or len(target_names) != n_targets:
+    shape_names = target_names(m)
+    if shape_names is None:
         raise TemplateError(
             f"mesh {m.get('name', chosen)!r} in {p} has {n_targets} morph targets but no matching "
             "extras.targetNames; re-export with target names (Blender: 'Export shape key names')."
@@ -163,7 +240,7 @@ def load_gltf(
         vertices=np.concatenate(verts),
         faces=np.concatenate(faces),
         basis=np.concatenate(deltas, axis=1),
-        names=[str(n) for n in target_names],
+        names=shape_names,
         uvs=np.concatenate(uvs) if len(uvs) == len(prims) else None,
         regions=regions,
         landmarks=landmarks,
