@@ -172,3 +172,57 @@ def test_no_import_cycles():
         for comp in bad
     ]
     assert not bad, "import cycles:\n" + "\n".join(report)
+
+
+# --- one glTF avatar reader ---------------------------------------------------------------------------------------
+
+GLTF_READER = ROOT / "face" / "avatars.py"
+
+
+def _reads_gltf(path: Path) -> list[str]:
+    """Where a module parses glTF itself: reads ``targetNames`` or spells out the GLB magic number."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "get":
+            if node.args and isinstance(node.args[0], ast.Constant) and node.args[0].value == "targetNames":
+                found.append(f"{path.name}:{node.lineno} reads targetNames")
+        elif isinstance(node, ast.Subscript) and isinstance(node.ctx, ast.Load):
+            if isinstance(node.slice, ast.Constant) and node.slice.value == "targetNames":
+                found.append(f"{path.name}:{node.lineno} reads targetNames")
+        elif isinstance(node, ast.Constant) and node.value in (0x46546C67, b"glTF"):
+            found.append(f"{path.name}:{node.lineno} parses the GLB header")
+    return found
+
+
+def test_glTF_avatars_are_read_in_one_place():
+    """face/avatars.py is the one glTF reader (the importers, CLI, REST and gRPC all go through it); a second
+    copy of its container or target-name logic drifts from it, as exporters/avatar.py's once did."""
+    assert _reads_gltf(GLTF_READER), "the check no longer sees the reader itself: update it"
+    others = [hit for p in sorted(ROOT.rglob("*.py")) if p != GLTF_READER for hit in _reads_gltf(p)]
+    assert not others, "glTF parsed outside face/avatars.py:\n" + "\n".join(others)
+
+
+# --- one bilabial set ---------------------------------------------------------------------------------------------
+
+
+def _bilabial_literals(path: Path) -> list[str]:
+    """Literal collections of exactly the phones P, B and M (a set, list or tuple of strings)."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, (ast.Set, ast.List, ast.Tuple)) and node.elts:
+            values = [e.value for e in node.elts if isinstance(e, ast.Constant) and isinstance(e.value, str)]
+            if len(values) == len(node.elts) and {v.upper() for v in values} == {"P", "B", "M"}:
+                found.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+    return found
+
+
+def test_the_bilabial_phones_are_defined_once():
+    """words.BILABIALS is the one set: the teacher, the closure loss and the metrics once each kept a copy."""
+    from speechmesh import lipsync_metrics, words
+    from speechmesh.teacher import visemes
+
+    home = ROOT / "words.py"
+    assert _bilabial_literals(home), "the check no longer sees words.BILABIALS: update it"
+    others = [hit for p in sorted(ROOT.rglob("*.py")) if p != home for hit in _bilabial_literals(p)]
+    assert not others, "P/B/M spelt out again (use speechmesh.words.BILABIALS):\n" + "\n".join(others)
+    assert visemes.BILABIALS is words.BILABIALS and lipsync_metrics.BILABIALS is words.BILABIALS

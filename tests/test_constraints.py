@@ -14,7 +14,7 @@ from speechmesh.face.default import default_template
 from speechmesh.lipsync_metrics import bilabial_closure, lip_gap, speaking_mask
 from speechmesh.pipeline import AnimateRequest, Pipeline, PipelineSettings
 from speechmesh.teacher.constraints import close_lips_at_bilabials
-from speechmesh.words import Phone
+from speechmesh.words import BILABIALS, Phone
 
 SPEECH = Path(__file__).resolve().parents[1].parent / "shared" / "speech"
 
@@ -38,7 +38,7 @@ def test_served_model_closes_the_lips_where_the_raw_network_does_not(pipelines):
         audio = decode_audio(path)
         prep = served.prepare(AnimateRequest(audio=audio, text=text))
         phones = prep.features.phones
-        assert any(p.phone in ("P", "B", "M") for p in phones), path.name
+        assert any(p.phone in BILABIALS for p in phones), path.name
         out = served.infer([prep])[0]
         a_served = served.finish(prep, out)
         a_raw = raw.finish(prep, out)  # the same network output, without the constraint

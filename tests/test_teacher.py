@@ -24,7 +24,7 @@ from speechmesh.lipsync_metrics import (
     upper_face_activity,
 )
 from speechmesh.teacher import TEACHER_STYLES, TeacherStyle, add_blinks, teacher_weights
-from speechmesh.words import Phone, Word
+from speechmesh.words import BILABIALS, Phone, Word
 
 SPEECH = Path(__file__).resolve().parents[1].parent / "shared" / "speech"
 IDX = {n: i for i, n in enumerate(ARKIT_BLENDSHAPES)}
@@ -128,7 +128,7 @@ def test_bilabials_close_the_lips(clips, head, fps):
     closed, count = 0.0, 0
     for _, audio, words, phones in clips:
         gap = lip_gap(teacher_weights(audio, words, phones, fps), head)
-        n = sum(p.phone in ("P", "B", "M") for p in phones)
+        n = sum(p.phone in BILABIALS for p in phones)
         if n:
             closed += bilabial_closure(gap, phones, fps, speaking_mask(words, len(gap), fps)) * n
             count += n

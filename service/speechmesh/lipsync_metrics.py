@@ -23,10 +23,9 @@ import numpy as np
 from .errors import TemplateError
 from .face.arkit import ARKIT_BLENDSHAPES
 from .face.template import Template
-from .words import Phone, Word
+from .words import BILABIALS, Phone, Word
 
 CLOSED_SHARE = 0.2  # "closed" = gap at most this share of the median gap while speaking
-BILABIALS = frozenset({"P", "B", "M"})
 # Upper-face channels that speech can drive; blinks (not predictable from speech) and gaze are left out.
 UPPER_FACE_ACTIVITY_CHANNELS: tuple[str, ...] = (
     "browDownLeft", "browDownRight", "browInnerUp", "browOuterUpLeft", "browOuterUpRight",

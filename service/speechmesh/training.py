@@ -29,6 +29,7 @@ from .model import JointAudioTextModel, ModelConfig, count_parameters
 from .modeldir import ModelCard, read_card, save_model_dir, write_card
 from .styles import style_vector
 from .text_features import PHONES, text_model_info
+from .words import BILABIALS
 
 CHECKPOINT_FILE = "checkpoint.pt"
 
@@ -196,7 +197,6 @@ def lip_gap_loss(
 
 def bilabial_shares(item: Prepared, fps: float) -> np.ndarray:
     """(T,) the share of each frame of a clip that a P, B or M phone covers."""
-    from .lipsync_metrics import BILABIALS
     from .text_features import phone_frame_features
 
     columns = [PHONES.index(p) for p in sorted(BILABIALS)]

@@ -9,6 +9,10 @@ from dataclasses import asdict, dataclass
 
 from .errors import InvalidWordsError
 
+# The phones that shut the lips (ARPAbet, no stress digits). The one definition: the teacher's closures, the
+# network's closure loss, the lip-sync metrics and the closure constraint all read this set.
+BILABIALS: frozenset[str] = frozenset({"P", "B", "M"})
+
 
 @dataclass(frozen=True)
 class Word:

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from ..words import BILABIALS as BILABIALS  # defined once in words.py; importable from here as before
+
 # Symmetric channels the viseme table speaks in; ``rig.LIP_CHANNEL_TO_ARKIT`` names their ARKit shapes.
 LIP_CHANNELS: tuple[str, ...] = (
     "funnel", "pucker", "stretch", "smile", "rollLower", "rollUpper", "shrugLower", "shrugUpper",
@@ -28,7 +30,6 @@ _OPEN = ("lowerDown", "upperUp")
 _TUCK = ("rollLower", "rollUpper", "shrugLower", "shrugUpper", "tongueOut", "jawForward")
 
 VOWELS: frozenset[str] = frozenset("AA AE AH AO AW AY EH ER EY IH IY OW OY UH UW".split())
-BILABIALS: frozenset[str] = frozenset({"P", "B", "M"})
 LABIODENTALS: frozenset[str] = frozenset({"F", "V"})
 ROUNDED: frozenset[str] = frozenset({"UW", "OW", "W", "UH", "AO", "OY", "SH", "ZH", "CH", "JH", "R", "ER"})
 # Phones during which the vocal folds normally vibrate (pitch is measured only there).
