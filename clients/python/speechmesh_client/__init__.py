@@ -20,13 +20,13 @@ from .errors import (
     TransportError,
     UnavailableError,
 )
-from .rest import AsyncRestClient, RestClient
+from .rest import AsyncRestClient, NotesOmittedWarning, RestClient
 from .results import AnimationResult, Frame, StreamHeader, StreamStatus, Word
 
 __version__ = "0.1.0"
 __all__ = [
     "AnimationResult", "ApiError", "AsyncGrpcClient", "AsyncRestClient", "AudioFormatError", "AuthenticationError",
-    "DeadlineExceededError", "Frame", "GrpcClient", "InvalidRequestError", "PcmAudio", "RestClient",
+    "DeadlineExceededError", "Frame", "GrpcClient", "InvalidRequestError", "NotesOmittedWarning", "PcmAudio", "RestClient",
     "ServerBusyError", "ServerError", "SpeechmeshClientError", "StreamHeader", "StreamStatus", "TransportError",
     "UnavailableError", "Word", "chunks", "read_wav",
 ]  # fmt: skip

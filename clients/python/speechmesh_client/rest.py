@@ -9,6 +9,7 @@ from __future__ import annotations
 import base64
 import json
 import os
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -101,7 +102,21 @@ def read_animate(call: AnimateCall, response: httpx.Response) -> AnimationResult
     body = response.content
     if call.keep_file or call.format in FILE_FORMATS:
         result.file = body
-    return decode_body(result, call.format, body)
+    decode_body(result, call.format, body)
+    if result.notes_omitted:
+        warnings.warn(NotesOmittedWarning(result.notes_omitted), stacklevel=3)
+    return result
+
+
+class NotesOmittedWarning(UserWarning):
+    """The server's notes did not all fit in its X-Notes header: ``AnimationResult.notes`` is incomplete
+    (``notes_omitted`` says by how many, -1 when unknown). The json and npz formats carry every note."""
+
+    def __init__(self, omitted: int) -> None:
+        many = f"{omitted} notes" if omitted > 0 else "some notes"
+        super().__init__(f"{many} did not fit in the X-Notes header and are missing from result.notes; ask for "
+                         "format json or npz to get them all")  # fmt: skip
+        self.omitted = omitted
 
 
 def _auth(api_key: str | None) -> dict[str, str]:

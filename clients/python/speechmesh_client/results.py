@@ -60,6 +60,10 @@ class AnimationResult:
     vertices: np.ndarray | None = None
     words: list[Word] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    # notes the server left out of ``notes`` (its X-Notes header holds only whole notes, up to a size); 0 when
+    # ``notes`` is complete, which json and npz bodies always are
+    notes_omitted: int = 0
+    bilabials_closed: int = 0  # bilabials (P, B, M) the server's lip-closure constraint shut the lips over
     model_id: str = ""
     backend: str = ""
     word_source: str = ""  # caller, alignment, transcription or none
@@ -127,8 +131,28 @@ def _json_header(headers: Mapping[str, str], name: str, default: Any) -> Any:
         return default
     try:
         return json.loads(text)
-    except json.JSONDecodeError:  # the server cuts long values at 4000 characters
-        return default
+    except json.JSONDecodeError:  # older servers cut long values at 4000 characters
+        return _CUT
+
+
+_CUT: Any = object()  # a header whose JSON was cut short
+
+
+def _int_header(headers: Mapping[str, str], name: str) -> int:
+    text = headers.get(name, "").strip()
+    return int(text) if text.isdigit() else 0
+
+
+def _header_notes(headers: Mapping[str, str]) -> tuple[list[str], int]:
+    """X-Notes, and how many notes it lacks: X-Notes-Omitted, or -1 when an older server cut its JSON short."""
+    notes = _json_header(headers, "x-notes", [])
+    if notes is _CUT or not isinstance(notes, list):
+        return [], -1
+    return [str(n) for n in notes], _int_header(headers, "x-notes-omitted")
+
+
+def _or(value: Any, default: Any) -> Any:
+    return default if value is _CUT else value
 
 
 def parse_shapes(text: str) -> dict[str, tuple[int, ...]]:
@@ -156,13 +180,16 @@ def result_from_headers(headers: Mapping[str, str]) -> AnimationResult:
     names = headers.get("x-blendshape-names", "")
     shapes = parse_shapes(headers.get("x-shape", ""))
     vertex_count = next((s[1] for k, s in shapes.items() if k in ("offsets", "vertices") and len(s) == 3), 0)
+    notes, omitted = _header_notes(headers)
     return AnimationResult(
         fps=float(headers.get("x-fps", "0") or 0),
         frame_count=int(headers.get("x-frame-count", "0") or 0),
         duration=float(headers.get("x-duration", "0") or 0),
         blendshape_names=[n for n in names.split(",") if n],
-        words=as_words(_json_header(headers, "x-words", [])),
-        notes=[str(n) for n in _json_header(headers, "x-notes", [])],
+        words=as_words(_or(_json_header(headers, "x-words", []), [])),
+        notes=notes,
+        notes_omitted=omitted,
+        bilabials_closed=_int_header(headers, "x-bilabials-closed"),
         model_id=headers.get("x-model", ""),
         backend=headers.get("x-backend", ""),
         word_source=headers.get("x-word-source", ""),
@@ -174,7 +201,7 @@ def result_from_headers(headers: Mapping[str, str]) -> AnimationResult:
             "content": headers.get("x-content", ""),
             "text_used": headers.get("x-text-used") == "true",
             **(
-                {"avatar_unmatched": _json_header(headers, "x-avatar-unmatched", [])}
+                {"avatar_unmatched": _or(_json_header(headers, "x-avatar-unmatched", []), [])}
                 if "x-avatar-unmatched" in headers
                 else {}
             ),
@@ -229,6 +256,9 @@ def _apply_metadata(result: AnimationResult, meta: dict[str, Any]) -> None:
     """json/npz bodies carry the request's metadata too; they are never cut short like headers."""
     if meta.get("notes") is not None:
         result.notes = [str(n) for n in meta["notes"]]
+        result.notes_omitted = 0
+    if meta.get("bilabials_closed") is not None:
+        result.bilabials_closed = int(meta["bilabials_closed"])
     for key in ("backend", "word_source", "request_id"):
         if meta.get(key):
             setattr(result, key, str(meta[key]))

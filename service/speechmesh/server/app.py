@@ -11,21 +11,16 @@ import asyncio
 import base64
 import binascii
 import contextlib
-import hashlib
-import hmac
 import io
 import json
 import logging
-import re
 import time
-import uuid
 import zipfile
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import h11
 import numpy as np
 from fastapi import FastAPI, Query, Request
 from fastapi import Path as FastAPIPath
@@ -39,14 +34,15 @@ from starlette.datastructures import MutableHeaders, UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.formparsers import MultiPartException, MultiPartParser
 from starlette.requests import ClientDisconnect
-from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from ..animation import Animation
 from ..errors import InvalidTextError, SpeechmeshError, UnknownStyleError
 from ..exporters import CONTENTS, FORMATS, MEDIA_TYPES, Encoded, UnknownFormatError, UnsupportedContentError
 from ..exporters import check_format as _check_format
 from ..exporters.base import check_content
-from ..pipeline import BACKENDS, AnimateRequest, UnknownBackendError
+from ..pipeline import BACKENDS, AnimateRequest
+from .common import bearer_matches, check_text_length, resolve_backend
+from .common import request_id as new_request_id
 from .logging import REQUEST_ID as REQUEST_ID_VAR
 from .logging import log_access
 from .metrics import Metrics
@@ -74,11 +70,11 @@ from .settings import ServerSettings
 log = logging.getLogger("speechmesh.server")
 
 PUBLIC_PATHS = frozenset({"/healthz", "/readyz"})  # never need an API key (load balancers, orchestrators)
+MAX_HEADER_NOTES = 4000  # characters of notes JSON in X-Notes; the notes that do not fit are counted in X-Notes-Omitted
 MAX_HEADER_JSON = 6000  # bytes of words JSON that still go in a header; longer lists are only in json/npz bodies
-REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
 RESULT_HEADERS = ["X-Request-ID", "X-Frame-Count", "X-FPS", "X-Duration", "X-Shape", "X-Content", "X-Model",
                   "X-Backend", "X-Blendshape-Names", "X-Word-Source", "X-Text-Used", "X-Words", "X-Words-Omitted",
-                  "X-Notes", "X-Avatar-Unmatched", "X-Avatar-Missing", "Server-Timing", "Retry-After", "Content-Disposition"]  # fmt: skip
+                  "X-Notes", "X-Notes-Omitted", "X-Bilabials-Closed", "X-Avatar-Unmatched", "X-Avatar-Missing", "Server-Timing", "Retry-After", "Content-Disposition"]  # fmt: skip
 FORM_FIELDS = (
     "audio",
     "avatar",
@@ -217,6 +213,9 @@ _HEADER_DOCS = {
     "X-Text-Used": "whether the text branch was used (false: audio-only; X-Notes says why)",
     "X-Words": "the aligned words as JSON [{word, start, end}], when short enough for a header",
     "X-Notes": "JSON list of notes, e.g. that a transcript could not be aligned and the clip went audio-only",
+    "X-Notes-Omitted": "how many notes did not fit in X-Notes (sent only when some did not; json and npz bodies "
+    "carry them all)",
+    "X-Bilabials-Closed": "how many bilabials (P, B, M) the lip-closure constraint shut the lips over",
     "Server-Timing": "milliseconds per stage: queue, decode, mel, alignment, text_model, model, encode",
 }
 ANIMATE_RESPONSES: dict[int | str, dict[str, Any]] = {
@@ -433,6 +432,20 @@ def _shapes(animation: Animation, content: str) -> str:
     return ";".join(f"{n}={','.join(map(str, shapes[n]))}" for n in names if n in shapes)
 
 
+def notes_header(notes: list, limit: int = MAX_HEADER_NOTES) -> tuple[str, int]:
+    """The notes as a JSON list of at most ``limit`` characters, and how many did not fit.
+
+    Whole notes are dropped from the end (never the JSON cut in the middle, which no client could parse); the
+    count goes in ``X-Notes-Omitted``. json and npz bodies carry every note under ``metadata``.
+    """
+    kept = [str(n) for n in notes]
+    text = _ascii_json(kept)
+    while len(text) > limit:
+        kept.pop()
+        text = _ascii_json(kept)
+    return text, len(notes) - len(kept)
+
+
 def result_headers(animation: Animation, encoded: Encoded, content: str, request_id: str) -> dict[str, str]:
     meta = animation.metadata
     headers = {
@@ -445,9 +458,12 @@ def result_headers(animation: Animation, encoded: Encoded, content: str, request
         "X-Backend": str(meta.get("backend", "")),
         "X-Word-Source": str(meta.get("word_source", "")),
         "X-Text-Used": "true" if meta.get("text_used") else "false",
-        "X-Notes": _ascii_json(meta.get("notes", []))[:4000],
         "Content-Disposition": f'attachment; filename="speechmesh-{request_id}.{encoded.extension}"',
     }
+    headers["X-Notes"], omitted = notes_header(meta.get("notes", []))
+    if omitted:
+        headers["X-Notes-Omitted"] = str(omitted)
+    headers["X-Bilabials-Closed"] = str(int(meta.get("bilabials_closed", 0)))
     if animation.weights is not None:
         headers["X-Blendshape-Names"] = ",".join(animation.weight_names)
     if encoded.metadata.get("space") == "avatar":  # the caller's own avatar: say what it could not follow
@@ -466,7 +482,16 @@ def result_headers(animation: Animation, encoded: Encoded, content: str, request
 
 def request_metadata(animation: Animation, request_id: str) -> dict[str, Any]:
     meta = animation.metadata
-    keys = ("backend", "transcript", "word_source", "text_used", "unaligned_words", "notes", "timings")
+    keys = (
+        "backend",
+        "transcript",
+        "word_source",
+        "text_used",
+        "unaligned_words",
+        "notes",
+        "bilabials_closed",
+        "timings",
+    )
     return {"request_id": request_id, **{k: meta.get(k) for k in keys}}
 
 
@@ -489,16 +514,6 @@ def annotate(encoded: Encoded, animation: Animation, request_id: str) -> bytes:
 # --- middleware: request ids, API keys, metrics, last-resort errors ---------------------------------------------
 
 
-def key_matches(token: bytes, keys: list[bytes]) -> bool:
-    """Whether ``token`` is one of ``keys``, in time that depends on neither which key matched nor their lengths:
-    every key is compared (no early exit), as SHA-256 digests of equal length."""
-    digest = hashlib.sha256(token).digest()
-    ok = 0
-    for key in keys:
-        ok |= hmac.compare_digest(digest, hashlib.sha256(key).digest())
-    return bool(ok) and bool(token)
-
-
 class ServiceMiddleware:
     def __init__(self, app, *, api_keys: list[bytes], metrics: Metrics) -> None:
         self.app = app
@@ -508,16 +523,14 @@ class ServiceMiddleware:
     def _authorized(self, scope) -> bool:
         if not self.api_keys or scope["path"] in PUBLIC_PATHS:
             return True
-        header = dict(scope.get("headers", [])).get(b"authorization", b"")
-        scheme, _, token = header.partition(b" ")
-        return key_matches(token.strip(), self.api_keys) and scheme.lower() == b"bearer"
+        return bearer_matches(dict(scope.get("headers", [])).get(b"authorization", b""), self.api_keys)
 
     async def __call__(self, scope, receive, send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
         incoming = dict(scope.get("headers", [])).get(b"x-request-id", b"").decode("latin-1")
-        request_id = incoming if REQUEST_ID.match(incoming) else uuid.uuid4().hex[:20]
+        request_id = new_request_id(incoming)
         scope.setdefault("state", {})["request_id"] = request_id
         token = REQUEST_ID_VAR.set(request_id)  # every log line of this request names it
         started = time.perf_counter()
@@ -553,81 +566,6 @@ class ServiceMiddleware:
             self.metrics.observe_request(route, scope.get("method", ""), status, seconds)
             log_access(route, scope.get("method", ""), status, seconds, request_id)
             REQUEST_ID_VAR.reset(token)
-
-
-def check_text_length(text: str | None, max_chars: int) -> None:
-    """Refuse an over-long transcript before it takes a place in the queue (REST and gRPC both use it)."""
-    if text is not None and len(text) > max_chars:
-        raise InvalidTextError(f"the transcript is {len(text)} characters long, over this server's limit of "
-                               f"{max_chars}; shorten it, or split the audio and transcript into parts.")  # fmt: skip
-
-
-class HeadTimeoutProtocol(H11Protocol):
-    """uvicorn's HTTP/1.1 protocol with a deadline for each request's head (request line and headers).
-
-    uvicorn waits forever for a head that never completes, so a client that opens connections and sends a few
-    bytes of headers (slowloris) would hold them all; this answers 408 and closes after ``head_timeout`` s.
-    Use it with ``uvicorn.run(..., http=head_timeout_protocol(seconds))`` (ServerSettings.uvicorn_options does).
-    """
-
-    head_timeout = 10.0
-    _head_timer: asyncio.TimerHandle | None = None
-
-    def connection_made(self, transport) -> None:  # type: ignore[override]
-        super().connection_made(transport)
-        self._arm_head_timer()
-
-    def on_response_complete(self) -> None:
-        super().on_response_complete()
-        if not self.transport.is_closing():
-            self._arm_head_timer()  # the next request's head, on a kept-alive connection
-
-    def handle_events(self) -> None:
-        super().handle_events()
-        if self.conn.their_state is not h11.IDLE:  # a whole head has arrived
-            self._cancel_head_timer()
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        self._cancel_head_timer()
-        super().connection_lost(exc)
-
-    def _arm_head_timer(self) -> None:
-        self._cancel_head_timer()
-        self._head_timer = self.loop.call_later(self.head_timeout, self._head_timed_out)
-
-    def _cancel_head_timer(self) -> None:
-        if self._head_timer is not None:
-            self._head_timer.cancel()
-            self._head_timer = None
-
-    def _head_timed_out(self) -> None:
-        self._head_timer = None
-        if self.conn.their_state is not h11.IDLE or self.transport.is_closing():
-            return
-        body = json.dumps(problem_body(408, "request-timeout", f"the request's headers did not arrive within "
-                                       f"{self.head_timeout:g} s; send the whole request without pauses.")).encode()  # fmt: skip
-        head = (f"HTTP/1.1 408 Request Timeout\r\ncontent-type: {PROBLEM_MEDIA_TYPE}\r\ncontent-length: {len(body)}"
-                "\r\nconnection: close\r\n\r\n").encode()  # fmt: skip
-        self.transport.write(head + body)
-        self.transport.close()
-
-
-def head_timeout_protocol(seconds: float) -> type[HeadTimeoutProtocol]:
-    """HeadTimeoutProtocol with its deadline set, as the ``http`` class of uvicorn."""
-    return type("HeadTimeoutProtocol", (HeadTimeoutProtocol,), {"head_timeout": float(seconds)})
-
-
-def resolve_backend(name: str | None, default: str, has_model: bool) -> str:
-    """The backend a request asked for (or the server's default), checked; REST and gRPC both use it."""
-    backend = default if name is None else name
-    if backend not in BACKENDS:
-        err = UnknownBackendError(f"unknown backend {backend!r}; choose one of: {', '.join(BACKENDS)}.")
-        err.valid = list(BACKENDS)  # type: ignore[attr-defined]
-        raise err
-    if backend == "model" and not has_model:
-        raise ModelUnavailableError("this server has no model loaded; send backend 'procedural', or start it with "
-                                    "a model directory (--model-dir).")  # fmt: skip
-    return backend
 
 
 # --- the app ----------------------------------------------------------------------------------------------------

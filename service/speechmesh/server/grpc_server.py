@@ -1,6 +1,6 @@
 """The gRPC front end (proto/speechmesh/v1/animator.proto) over the REST server's worker pool and pipeline.
 
-``Animate`` is REST's POST /v1/animate: the same checks (app.resolve_backend, exporters' check_format and
+``Animate`` is REST's POST /v1/animate: the same checks (common.resolve_backend, exporters' check_format and
 check_content, words.parse_words via the pipeline) and the same pool, so the same input gives the same numbers.
 ``StreamAnimate`` runs windowed inference (speechmesh.streaming) on the pipeline's loaded model; the windows of all
 streams go through one batching thread, so 16 streams cost about one padded batch per hop, not 16 model calls.
@@ -19,7 +19,6 @@ import logging
 import math
 import threading
 import time
-import uuid
 from collections.abc import AsyncIterator
 from concurrent.futures import Future
 from dataclasses import dataclass, field
@@ -49,7 +48,8 @@ from ..streaming import check_format as check_stream_format
 from ..styles import style_vector
 from ..teacher.constraints import close_lips_at_bilabials
 from ..text import validate_transcript
-from .app import REQUEST_ID, check_text_length, key_matches, resolve_backend
+from .common import bearer_matches, check_text_length, resolve_backend
+from .common import request_id as new_request_id
 from .metrics import Metrics
 from .pool import PoolClosedError, QueueFullError, WorkerPool
 from .problems import MissingAudioError
@@ -112,8 +112,7 @@ def _failure(exc: BaseException, request_id: str, metrics: Metrics) -> _Failure:
 
 
 def _request_id(context: grpc.aio.ServicerContext) -> str:
-    incoming = dict(context.invocation_metadata() or ()).get("x-request-id", "")
-    return incoming if isinstance(incoming, str) and REQUEST_ID.match(incoming) else uuid.uuid4().hex[:20]
+    return new_request_id(dict(context.invocation_metadata() or ()).get("x-request-id", ""))
 
 
 class InvalidMessageError(SpeechmeshError):
@@ -170,10 +169,7 @@ class ApiKeyInterceptor(grpc.aio.ServerInterceptor):
         self.keys = keys
 
     def authorized(self, metadata: tuple) -> bool:
-        value = dict(metadata or ()).get("authorization", "")
-        value = value.encode() if isinstance(value, str) else bytes(value)
-        scheme, _, token = value.partition(b" ")
-        return key_matches(token.strip(), self.keys) and scheme.lower() == b"bearer"  # REST's constant-time compare
+        return bearer_matches(dict(metadata or ()).get("authorization", ""), self.keys)  # REST's constant-time compare
 
     async def intercept_service(self, continuation, details: grpc.HandlerCallDetails):
         handler = await continuation(details)

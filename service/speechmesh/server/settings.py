@@ -119,7 +119,7 @@ class ServerSettings(BaseSettings):
     def uvicorn_options(self) -> dict:
         """Keyword arguments of ``uvicorn.run`` for these settings: idle keep-alive timeout, graceful shutdown, and
         logging left to ``configure_logging`` (no uvicorn log config, no uvicorn access log: the app logs access)."""
-        from .app import head_timeout_protocol
+        from .uvicorn_protocol import head_timeout_protocol
 
         return {
             "http": head_timeout_protocol(self.head_timeout_seconds),

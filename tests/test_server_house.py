@@ -1,0 +1,66 @@
+"""Issue #16 on the server layer: one finishing path for offline and streamed frames, the lip-closure count in
+every response, whole-JSON X-Notes (and a client that says when notes were left out), FastAPI's own idioms."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import httpx2 as httpx
+import numpy as np
+
+from speechmesh.animation import Animation
+from speechmesh.exporters import encode
+from speechmesh.server.app import MAX_HEADER_NOTES, notes_header, result_headers
+
+# --- X-Notes: whole notes, never JSON cut in the middle -------------------------------------------------------
+
+
+def _animation(notes: list[str]) -> Animation:
+    from speechmesh.face.default import default_template
+
+    template = default_template()
+    weights = np.zeros((3, 2), np.float32)
+    return Animation(fps=25.0, duration=0.12, template=template, weights=weights, weight_names=["jawOpen", "mouthClose"],
+                     metadata={"notes": notes, "backend": "model", "bilabials_closed": 2, "timings": {}})  # fmt: skip
+
+
+def test_long_notes_keep_their_json_whole_and_say_how_many_were_left_out():
+    notes = [f"note {i}: " + "x" * 90 for i in range(100)]  # about 10 000 characters of JSON
+    text, omitted = notes_header(notes)
+    kept = json.loads(text)  # the old header was cut at 4000 characters in the middle of a string
+    assert len(text) <= MAX_HEADER_NOTES and kept == notes[: len(kept)] and omitted == len(notes) - len(kept) > 0
+    assert notes_header(["short"]) == ('["short"]', 0)
+    assert notes_header(["y" * 5000]) == ("[]", 1)  # one note too long for any header: counted, not cut
+
+    anim = _animation(notes)
+    headers = result_headers(anim, encode(anim, "json", "weights"), "weights", "rid")
+    assert json.loads(headers["X-Notes"]) == kept and headers["X-Notes-Omitted"] == str(omitted)
+    assert headers["X-Bilabials-Closed"] == "2"
+    short = result_headers(_animation(["one"]), encode(anim, "json", "weights"), "weights", "rid")
+    assert "X-Notes-Omitted" not in short and json.loads(short["X-Notes"]) == ["one"]
+
+
+def _client_result(headers: dict[str, str]):
+    from speechmesh_client import NotesOmittedWarning
+    from speechmesh_client.rest import build_animate, read_animate
+
+    call = build_animate(b"RIFF", format="glb")
+    base = {"x-fps": "25", "x-frame-count": "3", "x-shape": "weights=3,2", "content-type": "model/gltf-binary"}
+    response = httpx.Response(200, headers={**base, **headers}, content=b"glTF")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = read_animate(call, response)
+    return result, [w for w in caught if issubclass(w.category, NotesOmittedWarning)]
+
+
+def test_the_python_client_says_when_notes_were_left_out():
+    result, warned = _client_result({"x-notes": '["a","b"]', "x-notes-omitted": "3", "x-bilabials-closed": "4"})
+    assert result.notes == ["a", "b"] and result.notes_omitted == 3 and result.bilabials_closed == 4
+    assert len(warned) == 1 and "3 notes" in str(warned[0].message) and warned[0].message.omitted == 3
+
+    result, warned = _client_result({"x-notes": '["a","b'})  # an older server cut the JSON: no longer silent
+    assert result.notes == [] and result.notes_omitted == -1 and len(warned) == 1
+
+    result, warned = _client_result({"x-notes": '["a"]'})
+    assert result.notes == ["a"] and result.notes_omitted == 0 and not warned
