@@ -64,3 +64,60 @@ def test_the_python_client_says_when_notes_were_left_out():
 
     result, warned = _client_result({"x-notes": '["a"]'})
     assert result.notes == ["a"] and result.notes_omitted == 0 and not warned
+
+
+# --- one finishing path: offline and streamed frames, and the closures they report ---------------------------
+
+
+def test_the_bilabial_constraint_is_called_from_one_place_only():
+    """Offline requests and stream windows both finish through Pipeline.finish_frames; nothing else calls the
+    constraint (the gRPC front end had its own copy of the finishing step)."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "service" / "speechmesh"
+    callers = sorted(str(p.relative_to(root)) for p in root.rglob("*.py")
+                     if "close_lips_at_bilabials(" in p.read_text() and p.name != "constraints.py")  # fmt: skip
+    assert callers == ["pipeline.py"]
+    grpc_source = (root / "server" / "grpc_server.py").read_text()
+    assert "finish_frames(" in grpc_source and "np.clip(" not in grpc_source
+
+
+def test_rest_grpc_and_streams_report_the_closures(monkeypatch):
+    from speechmesh.pipeline import Pipeline
+    from speechmesh.streaming import dictionary_phones
+    from speechmesh.teacher.visemes import closes_lips
+    from speechmesh.words import Word
+    from test_grpc_server import SHORT, grpc_app, pb2, pb2_grpc
+    from test_grpc_streaming import GOFORWARD, collect, pcm, requests
+
+    calls = []
+    original = Pipeline.finish_frames
+
+    def spy(self, output, **kwargs):
+        calls.append(kwargs.get("count_span"))
+        return original(self, output, **kwargs)
+
+    monkeypatch.setattr(Pipeline, "finish_frames", spy)
+    words = [{"word": "go", "start": 0.45, "end": 0.8}, {"word": "forward", "start": 0.8, "end": 1.5},
+             {"word": "ten", "start": 1.6, "end": 1.9}, {"word": "meters", "start": 1.9, "end": 2.6}]  # fmt: skip
+    expected = sum(1 for p in dictionary_phones([Word(**w) for w in words]) if closes_lips(p.phone))
+    assert expected == 1  # the M of "meters"
+    path, text, _ = SHORT  # "ten of clubs": the B of "clubs"
+    with grpc_app(max_batch_wait=0.0) as (client, channel):
+        r = client.post("/v1/animate", files={"audio": (path.name, path.read_bytes(), "audio/wav")},
+                        data={"text": text, "format": "json", "content": "weights"})  # fmt: skip
+        assert r.status_code == 200, r.text
+        assert r.headers["x-bilabials-closed"] == "1" and r.json()["metadata"]["bilabials_closed"] == 1
+        assert calls == [None]  # the offline request finished through finish_frames
+        stub = pb2_grpc.AnimatorStub(channel)
+        info = stub.Animate(pb2.AnimateRequest(audio=path.read_bytes(), text=text), timeout=60).info
+        assert info.bilabials_closed == 1
+
+        calls.clear()
+        audio, rate = pcm(GOFORWARD[0])
+        _, frames, status = collect(stub.StreamAnimate(requests(audio, rate, words=[pb2.Word(**w) for w in words]),
+                                                       timeout=60))  # fmt: skip
+        assert len(calls) == status.windows > 1  # every window finished through the same step
+        assert status.bilabials_closed == expected  # counted once, though windows overlap
+        _, _, status = collect(stub.StreamAnimate(requests(audio, rate), timeout=60))
+        assert status.bilabials_closed == 0  # no words, no phones, no closures

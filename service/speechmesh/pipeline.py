@@ -29,7 +29,7 @@ from .face.template import Template
 from .features import ClipFeatures, extract_features
 from .styles import StyleSpec, style_vector
 from .text import validate_transcript
-from .words import Word, parse_words, words_to_json
+from .words import Phone, Word, parse_words, words_to_json
 
 Backend = Literal["model", "procedural"]
 BACKENDS: tuple[str, ...] = ("model", "procedural")
@@ -61,6 +61,15 @@ class Prepared:
     features: ClipFeatures
     style: np.ndarray | str | None  # model: style vector; procedural: teacher style (name or mix)
     timings: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class Frames:
+    """Finished frames: weights (T × K) or offsets (T × V × 3), and how many bilabials the constraint closed."""
+
+    weights: np.ndarray | None
+    offsets: np.ndarray | None
+    bilabials_closed: int = 0
 
 
 @dataclass
@@ -189,20 +198,10 @@ class Pipeline:
             from .face.arkit import ARKIT_BLENDSHAPES
 
             model_id, fps, space, names = "procedural", self.fps, "weights", list(ARKIT_BLENDSHAPES)
-        weights = offsets = None
-        closed = 0
-        if space == "weights":
-            weights = np.clip(output, 0.0, 1.0).astype(np.float32)
-            if request.backend == "model" and self.settings.close_bilabials:
-                from .teacher.constraints import close_lips_at_bilabials
-
-                weights, closed = close_lips_at_bilabials(weights, names, features.phones, prepared.audio.duration, fps)
-            if request.blinks:
-                from .teacher.blinks import add_blinks
-
-                weights = add_blinks(weights, names, fps, seed=request.seed)
-        else:
-            offsets = output.reshape(output.shape[0], -1, 3).astype(np.float32)
+        frames = self.finish_frames(output, backend=request.backend, space=space, names=names, phones=features.phones,
+                                    duration=prepared.audio.duration, fps=fps, blinks=request.blinks,
+                                    seed=request.seed)  # fmt: skip
+        weights, offsets = frames.weights, frames.offsets
         metadata = {
             "backend": request.backend,
             "transcript": features.transcript,
@@ -212,7 +211,7 @@ class Pipeline:
             "notes": features.notes,
             "words": words_to_json(features.words),
             "timings": prepared.timings,
-            "bilabials_closed": closed,
+            "bilabials_closed": frames.bilabials_closed,
         }
         return Animation(
             fps=fps,
@@ -225,6 +224,30 @@ class Pipeline:
             model_id=model_id,
             metadata=metadata,
         )
+
+    def finish_frames(self, output: np.ndarray, *, backend: str, space: str, names: Sequence[str],
+                      phones: Sequence[Phone], duration: float, fps: float, blinks: bool = False, seed: int = 0,
+                      count_span: tuple[float, float] | None = None) -> Frames:  # fmt: skip
+        """A backend's raw output (T × D) as final frames: the one finishing step of offline requests (``finish``)
+        and of every window of a stream (the gRPC front end), so both give the same numbers.
+
+        Weights are clipped to [0, 1]; the model's get the lips shut over the bilabials of ``phones`` (when
+        ``close_bilabials``) and, when asked, seeded blinks. Offsets come back as T × V × 3. ``count_span``:
+        count only the closures whose middle lies in it (seconds; a stream window's emitted frames).
+        """
+        if space != "weights":
+            return Frames(None, output.reshape(output.shape[0], -1, 3).astype(np.float32))
+        weights = np.clip(output, 0.0, 1.0).astype(np.float32)
+        closed = 0
+        if backend == "model" and self.settings.close_bilabials:
+            from .teacher.constraints import close_lips_at_bilabials
+
+            weights, closed = close_lips_at_bilabials(weights, names, phones, duration, fps, count_span=count_span)
+        if blinks:
+            from .teacher.blinks import add_blinks
+
+            weights = add_blinks(weights, list(names), fps, seed=seed)
+        return Frames(weights, None, closed)
 
     def run(self, request: AnimateRequest) -> Animation:
         prepared = self.prepare(request)

@@ -149,6 +149,7 @@ def result_from_response(response: Any, format: str | None, content: str | None 
         words=[Word(w.word, w.start, w.end) for w in info.words], notes=list(info.notes), model_id=info.model_id,
         backend=info.backend, word_source=WORD_SOURCES.get(info.word_source, ""), request_id=info.request_id,
         template_id=info.template_id, vertex_count=info.vertex_count, format=format,
+        bilabials_closed=info.bilabials_closed,
     )  # fmt: skip
     content = content or "all"
     result.weights = _array(response.weights) if response.HasField("weights") else None
@@ -176,7 +177,7 @@ def status_from(msg: Any) -> StreamStatus:
     return StreamStatus(frame_count=msg.frame_count, audio_seconds=msg.audio_seconds,
                         processing_seconds=msg.processing_seconds, first_frame_latency=msg.first_frame_latency,
                         windows=msg.windows, words=[Word(w.word, w.start, w.end) for w in msg.words],
-                        notes=list(msg.notes))  # fmt: skip
+                        notes=list(msg.notes), bilabials_closed=msg.bilabials_closed)  # fmt: skip
 
 
 def frames_from(batch: Any, received: float) -> list[Frame]:

@@ -120,6 +120,7 @@ class StreamStatus:
     windows: int
     words: list[Word]
     notes: list[str]
+    bilabials_closed: int = 0  # bilabials the server's lip-closure constraint shut the lips over, in the frames sent
 
 
 # --- REST bodies and headers ------------------------------------------------------------------------------------

@@ -32,7 +32,7 @@ def key_matches(token: bytes, keys: list[bytes]) -> bool:
 
 def bearer_matches(authorization: bytes | str | None, keys: list[bytes]) -> bool:
     """Whether an ``Authorization`` value (``Bearer <key>``, the scheme in any case) carries one of ``keys``."""
-    value = (authorization or b"").encode() if isinstance(authorization, str) else bytes(authorization or b"")
+    value = authorization.encode() if isinstance(authorization, str) else bytes(authorization or b"")
     scheme, _, token = value.partition(b" ")
     return key_matches(token.strip(), keys) and scheme.lower() == b"bearer"
 

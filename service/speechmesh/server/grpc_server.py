@@ -46,7 +46,6 @@ from ..streaming import (
 )
 from ..streaming import check_format as check_stream_format
 from ..styles import style_vector
-from ..teacher.constraints import close_lips_at_bilabials
 from ..text import validate_transcript
 from .common import bearer_matches, check_text_length, resolve_backend
 from .common import request_id as new_request_id
@@ -287,6 +286,7 @@ class _Stream:
     names: list[str]
     text: str | None
     notes: list[str] = field(default_factory=list)
+    bilabials_closed: int = 0  # over the frames sent (each window counts the closures of the frames it emits)
 
 
 class AnimatorServicer(pb2_grpc.AnimatorServicer):
@@ -369,7 +369,7 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
             backend=str(meta.get("backend", "")), words=_words_pb(animation.words),
             word_source=WORD_SOURCES.get(meta.get("word_source", "none"), pb2.WORD_SOURCE_UNSPECIFIED),
             notes=[str(n) for n in meta.get("notes", [])], request_id=request_id,
-            template_id=animation.template.name,
+            template_id=animation.template.name, bilabials_closed=int(meta.get("bilabials_closed", 0)),
         )  # fmt: skip
 
     @staticmethod
@@ -523,7 +523,7 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
         yield pb2.StreamAnimateResponse(status=pb2.StreamStatus(
             frame_count=state.emitted, audio_seconds=state.mel.duration, processing_seconds=clock["compute"],
             first_frame_latency=first_frame_latency or 0.0, windows=state.windows, words=_words_pb(words),
-            notes=[n for n in notes if n]))  # fmt: skip
+            notes=[n for n in notes if n], bilabials_closed=st.bilabials_closed))  # fmt: skip
 
     async def _read(self, messages, st: _Stream, progress: asyncio.Event, clock: dict) -> None:
         """Feed the stream's audio and words into its state as they arrive (in the event loop: cheap per chunk)."""
@@ -567,23 +567,31 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
             clock["compute"] += time.perf_counter() - t0
 
     async def _run_window(self, st: _Stream, window: Window) -> np.ndarray:
+        """The window's final frames (T × D rows), finished by the same step as offline requests
+        (``Pipeline.finish_frames``: clipping, and the model's lip closure over the window's phones)."""
+        fps = st.state.p.fps
         if st.state.backend == "model":
             features = ClipFeatures(mel=window.mel, text=window.text, words=[], phones=[],
                                     text_present=window.text_present)  # type: ignore[arg-type]  # fmt: skip
             output = await asyncio.wrap_future(self._batcher().submit(features, st.style))
             card = self.pipeline.predictor.card
-            if card.output_space != "weights":
-                return output
-            weights = np.clip(output, 0.0, 1.0)
-            if self.pipeline.settings.close_bilabials:  # as offline, from the words' phones (if any)
-                fps = st.state.p.fps
-                weights, _ = close_lips_at_bilabials(weights, list(card.basis_names), window.phones,
-                                                     (window.stop - window.start) / fps, fps)  # fmt: skip
-            return weights
-        from ..teacher.rig import teacher_weights
+            space, names = card.output_space, list(card.basis_names)
+        else:
+            from ..teacher.rig import teacher_weights
 
-        return await asyncio.to_thread(teacher_weights, window.audio, window.words, window.phones, st.state.p.fps,
-                                       st.style)  # fmt: skip
+            output = await asyncio.to_thread(teacher_weights, window.audio, window.words, window.phones, fps,
+                                             st.style)  # fmt: skip
+            space, names = "weights", st.names
+        frames = self.pipeline.finish_frames(
+            output, backend=st.state.backend, space=space, names=names, phones=window.phones,
+            duration=(window.stop - window.start) / fps, fps=fps,
+            count_span=((window.emit_from - window.start) / fps, (window.emit_to - window.start) / fps),
+        )  # fmt: skip
+        st.bilabials_closed += frames.bilabials_closed
+        if frames.weights is not None:
+            return frames.weights
+        assert frames.offsets is not None
+        return frames.offsets.reshape(len(frames.offsets), -1)
 
     def _frames(self, st: _Stream, first: int, rows: np.ndarray):
         fps = st.state.p.fps

@@ -25,6 +25,7 @@ from ..audio import TARGET_RMS, Audio, frame_count, loudness_envelope
 from ..errors import InvalidWordsError
 from ..face.arkit import ARKIT_BLENDSHAPES
 from ..words import Phone, Word
+from .constraints import shut_lips
 from .lower_face import frame_times, lower_face
 from .styles import TeacherStyle, resolve_style
 from .upper_face import affect_tracks, upper_face_weights
@@ -99,20 +100,21 @@ def _lower(out: np.ndarray, phones: list[Phone], duration: float, fps: float, st
     art, tension = st.articulation, st.lip_tension
     jaw = np.clip(ch["jaw"] * st.jaw_range * gain, 0.0, 1.0)
     _set(out, "jawOpen", jaw)
-    _set(out, "mouthClose", shut * jaw)  # never above jawOpen, which would push the lips through each other
     _set(out, "jawForward", ch["jawForward"])
-    _set(out, "tongueOut", ch["tongueOut"] * (1.0 - shut))
-    _set(out, "mouthFunnel", ch["funnel"] * art * (1.0 - 0.3 * tension) * (1.0 - shut))
+    _set(out, "tongueOut", ch["tongueOut"])
+    _set(out, "mouthFunnel", ch["funnel"] * art * (1.0 - 0.3 * tension))
     _set(out, "mouthPucker", ch["pucker"] * art * (1.0 - 0.2 * tension))
     _set_pair(out, "mouthStretch", ch["stretch"] * art * (1.0 + 0.6 * tension))
     _set_pair(out, "mouthSmile", ch["smile"] * art)
-    _set_pair(out, "mouthLowerDown", ch["lowerDown"] * art * (1.0 - 0.5 * tension) * gain * (1.0 - shut))
-    _set_pair(out, "mouthUpperUp", ch["upperUp"] * art * (1.0 - 0.3 * tension) * (1.0 - shut))
+    _set_pair(out, "mouthLowerDown", ch["lowerDown"] * art * (1.0 - 0.5 * tension) * gain)
+    _set_pair(out, "mouthUpperUp", ch["upperUp"] * art * (1.0 - 0.3 * tension))
     _set(out, "mouthRollLower", ch["rollLower"] * art)
     _set(out, "mouthRollUpper", ch["rollUpper"] * art)
     _set(out, "mouthShrugLower", ch["shrugLower"] * art)
     _set(out, "mouthShrugUpper", ch["shrugUpper"] * art)
     _set_pair(out, "mouthPress", lf.bilabial * (0.15 + 0.5 * tension))
+    # mouthClose = shut × jawOpen (never above it), the lip-opening shapes withheld: the constraint's own closure
+    shut_lips(out, _INDEX, shut)
 
 
 def _upper(out: np.ndarray, audio: Audio, words: list[Word], phones: list[Phone], times: np.ndarray,
