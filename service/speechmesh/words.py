@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 
@@ -74,12 +75,13 @@ def parse_words(value: str | bytes | Sequence[dict], duration: float | None = No
         text = item["word"]
         if not isinstance(text, str) or not text.strip():
             raise InvalidWordsError(f"words[{i}].word must be a non-empty string.")
+        # JSON numbers only: float() would also take the strings "1.5" or " 2 ", and True is an int to Python
+        if not all(isinstance(item[k], numbers.Real) and not isinstance(item[k], bool) for k in ("start", "end")):
+            raise InvalidWordsError(f"words[{i}] start and end must be numbers of seconds.")
         try:
             start, end = float(item["start"]), float(item["end"])
-        except (TypeError, ValueError, OverflowError):  # OverflowError: an integer too large for a float
+        except OverflowError:  # an integer too large for a float
             raise InvalidWordsError(f"words[{i}] start and end must be numbers of seconds.") from None
-        if isinstance(item["start"], bool) or isinstance(item["end"], bool):
-            raise InvalidWordsError(f"words[{i}] start and end must be numbers of seconds.")
         if not (math.isfinite(start) and math.isfinite(end)):
             raise InvalidWordsError(f"words[{i}] ({text!r}) has a start or end that is not a finite number.")
         if start < 0:
