@@ -14,7 +14,7 @@ with atheris.instrument_imports(include=["speechmesh"]):
     from starlette.requests import Request
 
     from speechmesh.errors import SpeechmeshError
-    from speechmesh.server.app import read_animate
+    from speechmesh.server.routes.animation import read_animate
 
 CTYPES = [b"multipart/form-data; boundary=b", b"application/json", b"text/plain"]
 

@@ -11,7 +11,7 @@ import numpy as np
 
 from speechmesh.animation import Animation
 from speechmesh.exporters import encode
-from speechmesh.server.app import MAX_HEADER_NOTES, notes_header, result_headers
+from speechmesh.server.routes.animation import MAX_HEADER_NOTES, notes_header, result_headers
 
 # --- X-Notes: whole notes, never JSON cut in the middle -------------------------------------------------------
 
@@ -121,3 +121,108 @@ def test_rest_grpc_and_streams_report_the_closures(monkeypatch):
         assert status.bilabials_closed == expected  # counted once, though windows overlap
         _, _, status = collect(stub.StreamAnimate(requests(audio, rate), timeout=60))
         assert status.bilabials_closed == 0  # no words, no phones, no closures
+
+
+# --- FastAPI idioms: routers per area, Depends, a security scheme, a schema made from the code --------------------
+
+
+def _app(**overrides):
+    from speechmesh.server.app import create_app
+    from test_server_support import server_settings
+
+    return create_app(server_settings(**overrides))
+
+
+def test_one_router_per_area_and_no_route_defined_inside_create_app():
+    from fastapi import APIRouter
+    from fastapi.routing import APIRoute
+
+    from speechmesh.server.routes import animation, model, operations
+
+    areas = {"animation": animation, "model": model, "operations": operations}
+    routes = []
+    for name, module in areas.items():
+        assert isinstance(module.router, APIRouter) and module.router.routes, name
+        routes += [r for r in module.router.routes if isinstance(r, APIRoute)]
+    assert {r.path for r in routes} >= {"/v1/animate", "/v1/model", "/v1/styles", "/healthz", "/readyz", "/metrics",
+                                       "/problems/{kind}", "/openapi.json", "/docs"}  # fmt: skip
+    for r in routes:
+        assert "<locals>" not in r.endpoint.__qualname__, r.path  # a module-level handler, not a closure
+        assert r.endpoint.__module__.startswith("speechmesh.server.routes."), r.path
+    served = set(_app().openapi()["paths"])
+    assert served == {r.path for r in routes if r.include_in_schema}  # the app serves the routers' routes
+
+
+def test_settings_and_pool_are_dependencies_that_tests_override():
+    from starlette.testclient import TestClient
+
+    from speechmesh.server.deps import get_pool, get_settings
+    from test_server_support import server_settings
+
+    app = _app()
+
+    class FakePipeline:
+        has_model = False
+
+        def styles(self, backend):
+            return ["only-fake"]
+
+    class FakePool:
+        ready, pipeline = True, FakePipeline()
+
+        def depths(self):
+            return {"pending": 0}
+
+    app.dependency_overrides[get_pool] = FakePool
+    app.dependency_overrides[get_settings] = lambda: server_settings(backend="procedural", max_text_chars=7)
+    client = TestClient(app)  # no lifespan: the real pool never starts
+    ready = client.get("/readyz")
+    assert ready.status_code == 200 and ready.json()["backends"] == ["procedural"], ready.text
+    assert client.get("/v1/styles").json()["styles"] == ["only-fake"]
+    r = client.post("/v1/animate", files={"audio": ("a.wav", b"RIFF....", "audio/wav")}, data={"text": "eight ch"})
+    assert r.status_code == 400 and r.json()["kind"] == "invalid-text" and "limit of 7" in r.json()["detail"]
+    app.dependency_overrides.clear()
+    assert TestClient(app).get("/readyz").status_code == 503  # the real pool, not started
+
+
+def test_api_keys_are_a_security_scheme_in_the_schema():
+    from starlette.testclient import TestClient
+
+    app = _app(api_keys="k-1")
+    client = TestClient(app)
+    assert client.get("/openapi.json").status_code == 401 and client.get("/docs").status_code == 401
+    auth = {"authorization": "Bearer k-1"}
+    spec = client.get("/openapi.json", headers=auth).json()
+    schemes = spec["components"]["securitySchemes"]
+    ((name, scheme),) = schemes.items()
+    assert scheme["type"] == "http" and scheme["scheme"] == "bearer"
+    for path in ("/v1/animate", "/v1/model", "/v1/styles", "/metrics", "/problems/{kind}"):
+        (op,) = spec["paths"][path].values()
+        assert op["security"] == [{name: []}], path
+    for path in ("/healthz", "/readyz"):
+        assert "security" not in spec["paths"][path]["get"], path
+        assert client.get(path).status_code != 401
+    docs = client.get("/docs", headers=auth)
+    assert docs.status_code == 200 and "swagger-ui" in docs.text  # Swagger UI shows Authorize for the scheme
+    assert client.get("/v2/nothing").status_code == 401  # what no route serves stays behind the key
+    assert client.get("/v2/nothing", headers=auth).status_code == 404
+
+
+def test_the_animate_schema_is_made_from_the_models():
+    from pathlib import Path
+
+    from starlette.testclient import TestClient
+
+    from speechmesh.server import app as app_module
+    from speechmesh.server.routes import animation
+
+    for path in (animation.__file__, app_module.__file__):
+        text = Path(path).read_text()
+        assert '"properties"' not in text and "MULTIPART_SCHEMA" not in text, path  # no hand-written schema
+    spec = TestClient(_app()).get("/openapi.json").json()
+    body = spec["paths"]["/v1/animate"]["post"]["requestBody"]["content"]
+    multipart, js = body["multipart/form-data"]["schema"], body["application/json"]["schema"]
+    assert set(multipart["properties"]) == set(animation.AnimateForm.model_fields) == set(animation.FORM_FIELDS)
+    assert set(js["properties"]) == set(animation.AnimateJSON.model_fields)
+    assert multipart["required"] == ["audio"] and js["required"] == ["audio"]
+    assert multipart["properties"]["audio"]["format"] == "binary"

@@ -29,7 +29,12 @@ def test_common_checks():
     keys = [b"k1", b"secret"]
     assert bearer_matches(b"Bearer secret", keys) and bearer_matches("bearer  k1", keys)
     assert not bearer_matches(b"Basic secret", keys) and not bearer_matches(b"Bearer ", keys)
-    assert not bearer_matches(None, keys) and not bearer_matches("", keys) and not bearer_matches(b"", keys) and not bearer_matches(b"Bearer secret", [])
+    assert (
+        not bearer_matches(None, keys)
+        and not bearer_matches("", keys)
+        and not bearer_matches(b"", keys)
+        and not bearer_matches(b"Bearer secret", [])
+    )
     assert request_id("abc-1.2:3") == "abc-1.2:3"
     fresh = request_id("bad id!")
     assert fresh != "bad id!" and len(fresh) == 20 and request_id(None) != fresh

@@ -210,3 +210,8 @@ PROBLEM_SCHEMA: dict[str, Any] = {
         "errors": {"type": "array", "items": {"type": "object"}, "description": "each invalid field (422)"},
     },
 }
+
+
+def problem_doc(description: str) -> dict[str, Any]:
+    """An OpenAPI response that is a problem+json (for a route's ``responses=``)."""
+    return {"description": description, "content": {PROBLEM_MEDIA_TYPE: {"schema": PROBLEM_SCHEMA}}}
