@@ -155,120 +155,11 @@ export interface operations {
             content: {
                 "multipart/form-data": {
                     /**
-                     * Format: binary
-                     * @description the audio file: WAV, FLAC, OGG/Vorbis or Opus, MP3, AIFF; any rate, any channels
-                     */
-                    audio: string;
-                    /**
-                     * Text
-                     * @description the transcript; it is force-aligned to the audio
-                     * @example go forward ten meters
-                     */
-                    text?: string;
-                    /**
-                     * Words
-                     * @description word timestamps instead of a transcript: a list of {word, start, end} in seconds (in multipart, as JSON text); starts non-decreasing, start < end, inside the audio
-                     * @example [{"end": 0.7, "start": 0.45, "word": "go"}, {"end": 1.2, "start": 0.7, "word": "forward"}]
-                     */
-                    words?: string;
-                    /**
-                     * Style
-                     * @description a speaking style name (GET /v1/styles), or a mix as JSON weights that sum to 1; default: the even mix of the model's styles (procedural: neutral)
-                     * @example neutral
-                     */
-                    style?: string;
-                    /**
-                     * Content
-                     * @description which arrays: offsets, vertices, weights, or all the format carries
-                     * @default all
-                     * @example weights
-                     * @enum {string}
-                     */
-                    content?: "offsets" | "vertices" | "weights" | "all";
-                    /**
-                     * Format
-                     * @description the output file format
-                     * @default glb
-                     * @example glb
-                     * @enum {string}
-                     */
-                    format?: "npz" | "npy" | "f32" | "json" | "glb" | "usda" | "usdc" | "usdz";
-                    /**
-                     * Backend
-                     * @description model (the joint audio-text network) or procedural (the rule rig, needs no model); default: the server's
-                     * @example model
-                     * @enum {string}
-                     */
-                    backend?: "model" | "procedural";
-                    /**
-                     * Transcribe
-                     * @description without text or words: recognise the speech offline (slower); false: animate from the audio alone
-                     * @default true
-                     * @example false
-                     */
-                    transcribe?: boolean;
-                    /**
-                     * Blinks
-                     * @description add seeded natural blinks
-                     * @default false
-                     * @example true
-                     */
-                    blinks?: boolean;
-                    /**
-                     * Seed
-                     * @description seed of the blinks
-                     * @default 0
-                     * @example 0
-                     */
-                    seed?: number;
-                    /**
-                     * Format: binary
-                     * @description optional: your own ARKit-named avatar (.glb); the response is that file with a clip driving its morph targets (format glb; X-Avatar-Unmatched lists the targets nothing drives)
-                     */
-                    avatar?: string;
-                };
-                "application/json": {
-                    /**
-                     * Audio
-                     * @description the audio file's bytes in base64 (a data: URL prefix is allowed)
-                     * @example UklGRiQAAABXQVZFZm10IBAAAAABAAEAgD4AAAB9AAACABAAZGF0YQAAAAA=
-                     */
-                    audio: string;
-                    /**
                      * Text
                      * @description the transcript; it is force-aligned to the audio
                      * @example go forward ten meters
                      */
                     text?: string | null;
-                    /**
-                     * Words
-                     * @description word timestamps instead of a transcript: a list of {word, start, end} in seconds (in multipart, as JSON text); starts non-decreasing, start < end, inside the audio
-                     * @example [
-                     *       {
-                     *         "end": 0.7,
-                     *         "start": 0.45,
-                     *         "word": "go"
-                     *       },
-                     *       {
-                     *         "end": 1.2,
-                     *         "start": 0.7,
-                     *         "word": "forward"
-                     *       }
-                     *     ]
-                     */
-                    words?: {
-                        word: string;
-                        start: number;
-                        end: number;
-                    }[] | string | null;
-                    /**
-                     * Style
-                     * @description a speaking style name (GET /v1/styles), or a mix as JSON weights that sum to 1; default: the even mix of the model's styles (procedural: neutral)
-                     * @example neutral
-                     */
-                    style?: string | {
-                        [key: string]: number;
-                    } | null;
                     /**
                      * Content
                      * @description which arrays: offsets, vertices, weights, or all the format carries
@@ -314,6 +205,120 @@ export interface operations {
                      */
                     seed?: number;
                     /**
+                     * Audio
+                     * Format: binary
+                     * @description the audio file: WAV, FLAC, OGG/Vorbis or Opus, MP3, AIFF; any rate, any channels
+                     */
+                    audio: string;
+                    /**
+                     * Avatar
+                     * @description optional: your own ARKit-named avatar (.glb); the response is that file with a clip driving its morph targets (format glb; X-Avatar-Unmatched lists the targets nothing drives)
+                     */
+                    avatar?: string | null;
+                    /**
+                     * Words
+                     * @description word timestamps instead of a transcript: a list of {word, start, end} in seconds; starts non-decreasing, start < end, inside the audio, as JSON text
+                     * @example [{"word": "go", "start": 0.45, "end": 0.7}, {"word": "forward", "start": 0.7, "end": 1.2}]
+                     */
+                    words?: string | null;
+                    /**
+                     * Style
+                     * @description a speaking style name (GET /v1/styles), or a mix as JSON weights that sum to 1; default: the even mix of the model's styles (procedural: neutral)
+                     * @example neutral
+                     * @example {"calm": 0.5, "lively": 0.5}
+                     */
+                    style?: string | null;
+                };
+                "application/json": {
+                    /**
+                     * Text
+                     * @description the transcript; it is force-aligned to the audio
+                     * @example go forward ten meters
+                     */
+                    text?: string | null;
+                    /**
+                     * Content
+                     * @description which arrays: offsets, vertices, weights, or all the format carries
+                     * @default all
+                     * @example weights
+                     * @enum {string}
+                     */
+                    content?: "offsets" | "vertices" | "weights" | "all";
+                    /**
+                     * Format
+                     * @description the output file format
+                     * @default glb
+                     * @example glb
+                     * @enum {string}
+                     */
+                    format?: "npz" | "npy" | "f32" | "json" | "glb" | "usda" | "usdc" | "usdz";
+                    /**
+                     * Backend
+                     * @description model (the joint audio-text network) or procedural (the rule rig, needs no model); default: the server's
+                     * @example model
+                     * @enum {unknown}
+                     */
+                    backend?: "model" | "procedural";
+                    /**
+                     * Transcribe
+                     * @description without text or words: recognise the speech offline (slower); false: animate from the audio alone
+                     * @default true
+                     * @example false
+                     */
+                    transcribe?: boolean;
+                    /**
+                     * Blinks
+                     * @description add seeded natural blinks
+                     * @default false
+                     * @example true
+                     */
+                    blinks?: boolean;
+                    /**
+                     * Seed
+                     * @description seed of the blinks
+                     * @default 0
+                     * @example 0
+                     */
+                    seed?: number;
+                    /**
+                     * Words
+                     * @description word timestamps instead of a transcript: a list of {word, start, end} in seconds; starts non-decreasing, start < end, inside the audio
+                     * @example [
+                     *       {
+                     *         "end": 0.7,
+                     *         "start": 0.45,
+                     *         "word": "go"
+                     *       },
+                     *       {
+                     *         "end": 1.2,
+                     *         "start": 0.7,
+                     *         "word": "forward"
+                     *       }
+                     *     ]
+                     */
+                    words?: {
+                        /** Word */
+                        word: string;
+                        /** Start */
+                        start: number;
+                        /** End */
+                        end: number;
+                    }[] | string | null;
+                    /**
+                     * Style
+                     * @description a speaking style name (GET /v1/styles), or a mix as JSON weights that sum to 1; default: the even mix of the model's styles (procedural: neutral)
+                     * @example neutral
+                     */
+                    style?: string | {
+                        [key: string]: number;
+                    } | null;
+                    /**
+                     * Audio
+                     * @description the audio file's bytes in base64 (a data: URL prefix is allowed)
+                     * @example UklGRiQAAABXQVZFZm10IBAAAAABAAEAgD4AAAB9AAACABAAZGF0YQAAAAA=
+                     */
+                    audio: string;
+                    /**
                      * Avatar
                      * @description your own ARKit-named avatar (.glb) in base64, to be animated instead of the default head (format glb)
                      */
@@ -345,6 +350,10 @@ export interface operations {
                     "X-Words"?: string;
                     /** @description JSON list of notes, e.g. that a transcript could not be aligned and the clip went audio-only */
                     "X-Notes"?: string;
+                    /** @description how many notes did not fit in X-Notes (sent only when some did not; json and npz bodies carry them all) */
+                    "X-Notes-Omitted"?: string;
+                    /** @description how many bilabials (P, B, M) the lip-closure constraint shut the lips over */
+                    "X-Bilabials-Closed"?: string;
                     /** @description milliseconds per stage: queue, decode, mel, alignment, text_model, model, encode */
                     "Server-Timing"?: string;
                     [name: string]: unknown;

@@ -10,9 +10,10 @@ from fastapi.responses import HTMLResponse, JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from ..deps import API_KEY, MetricsDep, PoolDep, SettingsDep
-from ..problems import KINDS, ModelUnavailableError, NotReadyError, problem_doc
+from ..problems import KINDS, ModelUnavailableError, NotReadyError
+from ..problems import problem_doc as doc
 
-COMMON_RESPONSES = {401: problem_doc("an API key is required"), 422: problem_doc("a field has the wrong type")}
+COMMON_RESPONSES = {401: doc("an API key is required"), 422: doc("a field has the wrong type")}
 PUBLIC_PATHS = frozenset({"/healthz", "/readyz"})  # never need an API key (load balancers, orchestrators)
 
 router = APIRouter(tags=["operations"])
@@ -24,7 +25,7 @@ async def healthz() -> dict[str, str]:
 
 
 @router.get("/readyz", summary="Ready: model loaded, pool up",
-            responses={503: problem_doc("starting, stopping, or the default backend's model is missing")})  # fmt: skip
+            responses={503: doc("starting, stopping, or the default backend's model is missing")})  # fmt: skip
 async def readyz(pool: PoolDep, settings: SettingsDep) -> JSONResponse:
     if not pool.ready:
         raise NotReadyError("the worker pool is starting or stopping; retry shortly.")
@@ -51,8 +52,8 @@ async def prometheus(metrics: MetricsDep) -> Response:
 
 
 @router.get("/problems/{kind}", summary="What a problem type means", dependencies=API_KEY,
-            responses={404: problem_doc("no such problem type"), **COMMON_RESPONSES})  # fmt: skip
-async def problem_type(
+            responses={404: doc("no such problem type"), **COMMON_RESPONSES})  # fmt: skip
+async def problem_doc(
     kind: str = FastAPIPath(..., description="a problem's kind", examples=["unknown-style"]),
 ) -> JSONResponse:
     if kind not in KINDS:
