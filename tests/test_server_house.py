@@ -199,7 +199,10 @@ def test_api_keys_are_a_security_scheme_in_the_schema():
     for path in ("/v1/animate", "/v1/model", "/v1/styles", "/metrics", "/problems/{kind}"):
         (op,) = spec["paths"][path].values()
         assert op["security"] == [{name: []}], path
-    for path in ("/healthz", "/readyz"):
+    from speechmesh.server.routes.operations import PUBLIC_PATHS
+
+    assert {"/healthz", "/readyz"} == PUBLIC_PATHS
+    for path in PUBLIC_PATHS:
         assert "security" not in spec["paths"][path]["get"], path
         assert client.get(path).status_code != 401
     docs = client.get("/docs", headers=auth)

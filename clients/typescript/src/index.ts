@@ -73,6 +73,10 @@ export interface AnimationResult {
   vertexCount: number;
   words: Word[];
   notes: string[];
+  /** Notes missing from `notes`: X-Notes holds whole notes up to a size (json and npz bodies carry them all). */
+  notesOmitted: number;
+  /** Bilabials (P, B, M) the server's lip-closure constraint shut the lips over. */
+  bilabialsClosed: number;
   modelId: string;
   backend: string;
   wordSource: string;
@@ -201,6 +205,8 @@ export function resultFromHeaders(headers: Headers, format: Format, file: Uint8A
     vertexCount: vertexShape?.[1] ?? 0,
     words: jsonHeader<Word[]>(headers, "x-words", []),
     notes: jsonHeader<string[]>(headers, "x-notes", []),
+    notesOmitted: Number(headers.get("x-notes-omitted") ?? 0) || 0,
+    bilabialsClosed: Number(headers.get("x-bilabials-closed") ?? 0) || 0,
     modelId: headers.get("x-model") ?? "",
     backend: headers.get("x-backend") ?? "",
     wordSource: headers.get("x-word-source") ?? "",
@@ -215,7 +221,11 @@ export function resultFromHeaders(headers: Headers, format: Format, file: Uint8A
 function applyMetadata(result: AnimationResult, meta: Record<string, unknown> | undefined): void {
   if (!meta) return;
   result.metadata = meta;
-  if (Array.isArray(meta.notes)) result.notes = meta.notes.map(String);
+  if (Array.isArray(meta.notes)) {
+    result.notes = meta.notes.map(String);
+    result.notesOmitted = 0; // bodies are never cut short
+  }
+  if (typeof meta.bilabials_closed === "number") result.bilabialsClosed = meta.bilabials_closed;
   if (typeof meta.word_source === "string") result.wordSource = meta.word_source;
   if (typeof meta.backend === "string") result.backend = meta.backend;
 }

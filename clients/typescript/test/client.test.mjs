@@ -38,6 +38,8 @@ test("json weights come back as a Float32Array with names, words and metadata", 
   assert.equal(r.wordSource, "alignment");
   assert.equal(r.modelId, "server-test");
   assert.ok(Array.isArray(r.notes) && r.requestId.length > 0);
+  assert.equal(r.notesOmitted, 0);
+  assert.equal(r.bilabialsClosed, 1); // the B of "clubs", shut by the server's lip-closure constraint
   assert.equal(frameOf(r.weights, 52, 1).length, 52);
   assert.equal(r.mediaType, "application/json");
 });

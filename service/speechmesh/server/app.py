@@ -29,6 +29,7 @@ from ..errors import SpeechmeshError
 from ..exporters import CONTENTS, FORMATS, UnknownFormatError, UnsupportedContentError
 from .common import bearer_matches
 from .common import request_id as new_request_id
+from .deps import API_KEY
 from .logging import REQUEST_ID as REQUEST_ID_VAR
 from .logging import log_access
 from .metrics import Metrics
@@ -215,7 +216,7 @@ def _mount_web_demo(app: FastAPI) -> None:
         app.router.default = StaticFiles(directory=WEB_DIR, html=True)
         return
 
-    @app.get("/", include_in_schema=False)
+    @app.get("/", include_in_schema=False, dependencies=API_KEY)  # as the built demo (the middleware checks it)
     async def web_missing() -> HTMLResponse:
         return HTMLResponse("<!doctype html><title>speechmesh</title><p>The web demo is not built: run <code>make "
                             "web</code> (or <code>make run</code>). The API is at <a href=/docs>/docs</a>.</p>")  # fmt: skip
