@@ -151,13 +151,13 @@ FORM_FIELDS = tuple(AnimateForm.model_fields)  # what a multipart body may carry
 FILE_FIELDS = ("audio", "avatar")
 
 
-def request_body(**media: type[BaseModel]) -> dict[str, Any]:
+def request_body(media: dict[str, type[BaseModel]]) -> dict[str, Any]:
     """The ``openapi_extra`` of a route whose body a dependency reads: each media type's schema is its model's."""
     content = {}
-    for media_type, model in media.items():
-        schema = inline_defs(model.model_json_schema())
+    for media_type, body_model in media.items():
+        schema = inline_defs(body_model.model_json_schema())
         schema.pop("title", None)
-        content[media_type.replace("_", "/").replace("form/data", "form-data")] = {"schema": schema}
+        content[media_type] = {"schema": schema}
     return {"requestBody": {"required": True, "content": content}}
 
 
@@ -484,7 +484,7 @@ router = APIRouter(tags=["animation"], dependencies=API_KEY)
 
 
 @router.post("/v1/animate", response_class=Response, responses=ANIMATE_RESPONSES, summary="Animate a face from speech",
-             openapi_extra=request_body(multipart_form_data=AnimateForm, application_json=AnimateJSON))  # fmt: skip
+             openapi_extra=request_body({"multipart/form-data": AnimateForm, "application/json": AnimateJSON}))  # fmt: skip
 async def animate(request: Request, upload: Annotated[AnimateUpload, Depends(read_upload)], settings: SettingsDep,
                   pool: PoolDep) -> Response:  # fmt: skip
     """Audio and a transcript (or word timestamps) in; the animation in the requested format out."""
