@@ -16,11 +16,7 @@ ROOT = Path(__file__).resolve().parents[1] / "service" / PACKAGE
 
 # Modules allowed to import each other round a cycle, with why. Keep it tiny: each entry is a debt. A cycle is
 # let through only when every module in it is listed in one entry.
-ALLOWED_CYCLES: dict[frozenset[str], str] = {
-    # app starts grpc_server and grpc_server reuses app's request helpers; settings imports app's protocol hook.
-    # server/ is being restructured separately (issue #16); drop this entry once that lands.
-    frozenset({"speechmesh.server.app", "speechmesh.server.grpc_server", "speechmesh.server.settings"}): "issue #16",
-}
+ALLOWED_CYCLES: dict[frozenset[str], str] = {}
 
 
 def _module_names(root: Path = ROOT) -> dict[str, Path]:
