@@ -3,6 +3,7 @@ incremental front end against the offline one."""
 
 from __future__ import annotations
 
+import io
 import time
 
 import grpc
@@ -274,3 +275,51 @@ def test_stream_after_errors_still_serves(stub):
     audio, rate = pcm(CLIPS[0][0])
     _, frames, status = collect(stub.StreamAnimate(requests(audio, rate, chunk_s=0.5), timeout=60))
     assert status.frame_count == len(frames) == round(CLIPS[0][2] * 25)
+
+
+# The shipped model against itself, streamed and whole: its BiLSTMs lean on audio beyond the 0.3 s lookahead more
+# than the untrained model does, and words change what a window sees, so its bounds are measured, not borrowed
+# (benchmarks/streaming_offline.py reports the numbers; docs/streaming.md explains where they come from).
+BUNDLED_MAX_DIFF, BUNDLED_MEAN_DIFF = 0.15, 0.01
+
+
+@pytest.fixture(scope="module")
+def bundled():
+    from speechmesh.pipeline import DEFAULT_MODEL_DIR
+
+    with grpc_app(model_dir=DEFAULT_MODEL_DIR, max_batch_wait=0.0) as (client, channel):
+        yield client, pb2_grpc.AnimatorStub(channel)
+
+
+@pytest.fixture(scope="module")
+def bundled_stub(bundled):
+    return bundled[1]
+
+
+def test_the_bundled_model_answers_rest_and_grpc_alike(bundled):
+    """The shipped model, its style and its lip constraint give the same bytes over both front ends."""
+    client, stub = bundled
+    path, text, _ = GOFORWARD
+    style = client.get("/v1/model").json()["styles"][-1]
+    r = stub.Animate(pb2.AnimateRequest(audio=path.read_bytes(), text=text, style=pb2.Style(name=style),
+                                        content=pb2.CONTENT_WEIGHTS), timeout=120)  # fmt: skip
+    rest = client.post("/v1/animate", files={"audio": (path.name, path.read_bytes(), "audio/wav")},
+                       data={"text": text, "style": style, "format": "npy", "content": "weights"})  # fmt: skip
+    assert rest.status_code == 200, rest.text
+    np.testing.assert_array_equal(array(r.weights), np.load(io.BytesIO(rest.content)))
+    assert r.info.model_id == rest.headers["X-Model"] and r.info.model_id.startswith("speechmesh-default")
+    assert r.info.bilabials_closed == int(rest.headers["X-Bilabials-Closed"])
+
+
+@pytest.mark.parametrize("clip", [SHORT, GOFORWARD], ids=["short", "goforward"])
+def test_the_bundled_model_streams_what_it_animates_whole(bundled_stub, clip):
+    audio, rate = pcm(clip[0])
+    expected, info = offline(bundled_stub, clip)
+    header, frames, status = collect(bundled_stub.StreamAnimate(requests(audio, rate), timeout=120))
+    assert header.model_id == info.info.model_id and header.model_id.startswith("speechmesh-default")
+    got = check_frames(frames, len(expected), header.fps)
+    diff = np.abs(got - expected)
+    print(f"bundled {clip[0].name}: max {diff.max():.4f} mean {diff.mean():.5f}")
+    assert diff.max() <= BUNDLED_MAX_DIFF and diff.mean() <= BUNDLED_MEAN_DIFF, (diff.max(), diff.mean())
+    jaw = list(header.blendshape_names).index("jawOpen")
+    assert np.corrcoef(got[:, jaw], expected[:, jaw])[0, 1] > 0.95  # the same mouth, not merely a small error
