@@ -37,9 +37,11 @@ RUN pip install --no-deps . \
     && pip check
 COPY --from=web /src/service/speechmesh/server/web /opt/venv/lib/python3.11/site-packages/speechmesh/server/web
 COPY proto ./proto
-# Built in, so no replica does it at startup: the gRPC stubs (speechmesh/_gen, from the .proto) and the default
-# model's ONNX graph beside its weights (export-onnx also checks its parity with torch); then a smoke import.
+# Built in, so no replica does it at startup: the gRPC stubs and Audio2Face-3D's descriptors (speechmesh/_gen, from
+# proto/) and the default model's ONNX graph beside its weights (export-onnx also checks its parity with torch); then
+# a smoke import.
 RUN SPEECHMESH_PROTO_DIR=/src/proto python -m speechmesh.server.proto \
+    && SPEECHMESH_PROTO_DIR=/src/proto python -m speechmesh.server.a2f_proto \
     && speechmesh export-onnx "$(python -c 'from speechmesh.pipeline import DEFAULT_MODEL_DIR; print(DEFAULT_MODEL_DIR)')" \
     && python -c "import speechmesh.server.app, speechmesh.server.grpc_server"
 

@@ -14,3 +14,4 @@ SPEECH = SHARED / "speech"  # 8 real clips with transcripts
 CORPUS = SHARED / "corpus"  # 433 real English clips
 GRID = SHARED / "video" / "grid_s1"  # talking-face video of one real speaker, with word alignments
 ICT_FACEKIT = SHARED / "assets" / "ict-facekit" / "face_f16.npz"  # a real third-party ARKit rig
+A2F_PROTOS = SHARED / "a2f-protos"  # NVIDIA's Audio2Face-3D gRPC interface, as published

@@ -45,7 +45,7 @@ from .errors import AudioTooLongError, AudioTooShortError, InvalidAudioError, Sp
 from .words import Phone, Word, parse_words
 
 ENCODINGS = ("pcm16", "float32")
-MIN_RATE, MAX_RATE = 8000, 96000
+MIN_RATE, MAX_RATE = 8000, 192000
 HOP_S = FINE_HOP / SAMPLE_RATE
 BLOCK = int(round(LOUDNESS_BLOCK_S * SAMPLE_RATE))
 SMOOTH_BEFORE, SMOOTH_AFTER = 8, 7  # text_features.smooth_frames' window

@@ -30,7 +30,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from ..animation import Animation
-from ..errors import ModelDirError, SpeechmeshError
+from ..errors import SpeechmeshError
 from ..exporters import check_format
 from ..exporters.base import check_content, require_weights
 from ..features import ClipFeatures
@@ -47,8 +47,9 @@ from ..streaming import (
 from ..streaming import check_format as check_stream_format
 from ..styles import style_vector
 from ..text import validate_transcript
+from .a2f import A2FControllerServicer, a2f_handler
 from .common import bearer_matches, check_text_length, resolve_backend
-from .common import request_id as new_request_id
+from .grpc_errors import call_request_id, failure, status_code
 from .metrics import Metrics
 from .pool import PoolClosedError, QueueFullError, WorkerPool
 from .problems import MissingAudioError
@@ -69,49 +70,6 @@ ENCODINGS = {pb2.AUDIO_ENCODING_UNSPECIFIED: "pcm16", pb2.AUDIO_ENCODING_PCM16: 
              pb2.AUDIO_ENCODING_FLOAT32: "float32"}  # fmt: skip
 MAX_LOOKAHEAD = 5.0
 STREAM_BATCH = 32  # most windows in one model call
-
-
-# --- errors ---------------------------------------------------------------------------------------------------
-
-
-def status_code(exc: SpeechmeshError) -> grpc.StatusCode:
-    """A typed error's gRPC code; a broken model directory is the server's state: UNAVAILABLE, as REST's 503."""
-    if isinstance(exc, ModelDirError):
-        return grpc.StatusCode.UNAVAILABLE
-    return getattr(grpc.StatusCode, exc.grpc_code, grpc.StatusCode.INVALID_ARGUMENT)
-
-
-class _Failure(Exception):
-    """An error already turned into a gRPC status."""
-
-    def __init__(self, code: grpc.StatusCode, message: str, kind: str = "") -> None:
-        super().__init__(message)
-        self.code, self.message, self.kind = code, message, kind
-
-    def metadata(self, request_id: str) -> tuple[tuple[str, str], ...]:
-        """Trailing metadata: the problem kind REST puts in problem+json, so clients tell errors apart alike."""
-        return (
-            (("speechmesh-kind", self.kind), ("x-request-id", request_id))
-            if self.kind
-            else (("x-request-id", request_id),)
-        )
-
-
-def _failure(exc: BaseException, request_id: str, metrics: Metrics) -> _Failure:
-    if isinstance(exc, _Failure):
-        return exc
-    if isinstance(exc, SpeechmeshError):
-        if isinstance(exc, (QueueFullError, PoolClosedError)):
-            metrics.rejected.labels(exc.kind).inc()
-        return _Failure(status_code(exc), exc.detail, exc.kind)
-    log.error("unhandled error in gRPC request %s", request_id, exc_info=exc)
-    return _Failure(
-        grpc.StatusCode.INTERNAL, f"an internal error occurred; report the request id {request_id}.", "internal-error"
-    )
-
-
-def _request_id(context: grpc.aio.ServicerContext) -> str:
-    return new_request_id(dict(context.invocation_metadata() or ()).get("x-request-id", ""))
 
 
 class InvalidMessageError(SpeechmeshError):
@@ -312,7 +270,7 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
 
     async def Animate(self, request, context: grpc.aio.ServicerContext):  # noqa: N802 - the proto's name
         started = time.perf_counter()
-        request_id = _request_id(context)
+        request_id = call_request_id(context)
         code = grpc.StatusCode.OK
         try:
             await context.send_initial_metadata((("x-request-id", request_id),))
@@ -321,9 +279,9 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
             if isinstance(exc, asyncio.CancelledError):
                 code = grpc.StatusCode.CANCELLED
                 raise
-            failure = _failure(exc, request_id, self.metrics)
-            code = failure.code
-            await context.abort(failure.code, failure.message, failure.metadata(request_id))
+            failed = failure(exc, request_id, self.metrics)
+            code = failed.code
+            await context.abort(failed.code, failed.message, failed.metadata(request_id))
         finally:
             self._observe("Animate", code, started)
 
@@ -391,29 +349,40 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
 
     async def StreamAnimate(self, request_iterator, context: grpc.aio.ServicerContext):  # noqa: N802
         started = time.perf_counter()
-        request_id = _request_id(context)
+        request_id = call_request_id(context)
         code = grpc.StatusCode.OK
+        try:
+            async for response in self.open_stream(request_iterator, context, request_id):
+                yield response
+        except BaseException as exc:
+            if isinstance(exc, (asyncio.CancelledError, GeneratorExit)):
+                code = grpc.StatusCode.CANCELLED
+                raise
+            failed = failure(exc, request_id, self.metrics)
+            code = failed.code
+            await context.abort(failed.code, failed.message, failed.metadata(request_id))
+        finally:
+            self._observe("StreamAnimate", code, started)
+
+    async def open_stream(self, request_iterator, context, request_id: str,
+                          max_seconds: float | None = None) -> AsyncIterator:  # fmt: skip
+        """The streaming engine for any front end that speaks StreamAnimate's messages (StreamAnimate itself, the
+        Audio2Face-3D interface): admission against the stream limit, then the stream. ``max_seconds``: the
+        stream's audio limit (default: the server's ``max_audio_seconds``)."""
         self.streams += 1
         try:
             if self.streams > self.settings.queue_length:
                 raise QueueFullError(f"the server is serving {self.streams - 1} streams, its limit; retry shortly.")
             if not self.pool.ready:
                 raise PoolClosedError("the server is starting or shutting down; open the stream again shortly.")
-            async for response in self._stream(request_iterator, context, request_id):
+            async for response in self._stream(request_iterator, context, request_id, max_seconds):
                 yield response
-        except BaseException as exc:
-            if isinstance(exc, (asyncio.CancelledError, GeneratorExit)):
-                code = grpc.StatusCode.CANCELLED
-                raise
-            failure = _failure(exc, request_id, self.metrics)
-            code = failure.code
-            await context.abort(failure.code, failure.message, failure.metadata(request_id))
         finally:
             self.streams -= 1
-            self._observe("StreamAnimate", code, started)
 
-    def _setup(self, config, request_id: str) -> tuple[_Stream, Any]:
+    def _setup(self, config, request_id: str, max_seconds: float | None = None) -> tuple[_Stream, Any]:
         s = self.settings
+        max_seconds = max_seconds or s.max_audio_seconds
         fmt = check_stream_format(config.sample_rate, ENCODINGS.get(config.encoding, "unknown"), config.channels or 1)
         content = {pb2.CONTENT_UNSPECIFIED: "weights", pb2.CONTENT_WEIGHTS: "weights",
                    pb2.CONTENT_OFFSETS: "offsets", pb2.CONTENT_VERTICES: "vertices"}.get(config.content)  # fmt: skip
@@ -438,7 +407,7 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
             names = list(card.basis_names) if card.output_space == "weights" else []
             track = WordTrack(fps, card.text_model, card.config.text_dim - card.config.phone_dim,
                               phone_features=card.config.phone_dim > 0)  # fmt: skip
-            params = StreamParams(fps, lookahead, left_context=1.0, min_hop=0.08, max_seconds=s.max_audio_seconds)
+            params = StreamParams(fps, lookahead, left_context=1.0, min_hop=0.08, max_seconds=max_seconds)
         else:
             from ..face.arkit import ARKIT_BLENDSHAPES
 
@@ -447,7 +416,7 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
             names = list(ARKIT_BLENDSHAPES)
             track = WordTrack(fps, None, 0, vectors=False)
             # the rig's cost is per window, not per frame: longer hops keep 16 streams within two cores
-            params = StreamParams(fps, lookahead, left_context=0.6, min_hop=0.2, max_seconds=s.max_audio_seconds)
+            params = StreamParams(fps, lookahead, left_context=0.6, min_hop=0.2, max_seconds=max_seconds)
         if config.words:
             track.add(check_words([{"word": w.word, "start": w.start, "end": w.end} for w in config.words]))
         stream = _Stream(StreamState(params, track, backend), PcmDecoder(fmt), content, style, names, text)
@@ -460,7 +429,7 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
         )  # fmt: skip
         return stream, header
 
-    async def _stream(self, request_iterator, context, request_id: str) -> AsyncIterator:
+    async def _stream(self, request_iterator, context, request_id: str, max_seconds: float | None) -> AsyncIterator:
         messages = request_iterator.__aiter__()
         try:
             first = await messages.__anext__()
@@ -470,7 +439,7 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
         if first.WhichOneof("message") != "config":
             raise StreamConfigError(f"the first message must be a StreamConfig, got {first.WhichOneof('message') or 'an empty message'}; "
                                     "send config, then audio (and word events), then end.")  # fmt: skip
-        st, header = self._setup(first.config, request_id)
+        st, header = self._setup(first.config, request_id, max_seconds)
         yield pb2.StreamAnimateResponse(header=header)
 
         state = st.state
@@ -670,15 +639,20 @@ async def start_grpc_server(pool: WorkerPool, settings: ServerSettings, metrics:
     ]
     server = grpc.aio.server(options=options, interceptors=[ApiKeyInterceptor(keys)])
     servicer = AnimatorServicer(pool, settings, metrics)
-    server.add_generic_rpc_handlers((animator_handler(servicer),))
+    a2f = A2FControllerServicer(servicer, settings.a2f_max_buffer_seconds, settings.a2f_max_clip_seconds)
+    server.add_generic_rpc_handlers((animator_handler(servicer), a2f_handler(a2f)))
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     names = (pb2.DESCRIPTOR.services_by_name["Animator"].full_name, health.SERVICE_NAME, reflection.SERVICE_NAME)
+    # (A2F-3D's service is answered but not listed: reflection serves descriptors from the default pool only)
     reflection.enable_server_reflection(names, server)
     address = f"{settings.host}:{settings.grpc_port}"
     port = server.add_insecure_port(address)
     if not port:
         raise OSError(f"cannot bind the gRPC port {address}; choose another with --grpc-port")
+    if settings.a2f_port and not server.add_insecure_port(f"{settings.host}:{settings.a2f_port}"):
+        raise OSError(f"cannot bind the Audio2Face-3D port {settings.host}:{settings.a2f_port}; choose another "
+                      "with --a2f-port")  # fmt: skip
     await server.start()
     status = health_pb2.HealthCheckResponse.SERVING if pool.ready else health_pb2.HealthCheckResponse.NOT_SERVING
     for name in ("", SERVICE):

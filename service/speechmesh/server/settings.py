@@ -33,6 +33,10 @@ class ServerSettings(BaseSettings):
         32, ge=1, description="concurrent gRPC streams one connection may open"
     )
     stream_lookahead_seconds: float = Field(0.3, ge=0, le=5, description="default lookahead of StreamAnimate")
+    a2f_port: int = Field(0, ge=0, le=65535, description="also answer Audio2Face-3D clients on this port (its "
+                          "default is 52000); the gRPC port always does. 0: no extra port")  # fmt: skip
+    a2f_max_buffer_seconds: float = Field(10.0, gt=0, description="longest AudioWithEmotion buffer (A2F-3D's limit)")
+    a2f_max_clip_seconds: float = Field(300.0, gt=0, description="longest Audio2Face-3D stream (A2F-3D's limit)")
 
     # --- the pipeline ---
     model_dir: Path | None = Field(None, description="model directory; default: the bundled model")

@@ -1,0 +1,249 @@
+"""The Audio2Face-3D controller interface on a live server, spoken by a client built here from NVIDIA's own
+published protos (../shared/a2f-protos), not from the product's copy: the bytes on the wire are what counts."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import grpc
+import grpc_tools
+import numpy as np
+import pytest
+import soundfile as sf
+
+from shared_data import A2F_PROTOS
+from speechmesh.face.arkit import ARKIT_BLENDSHAPES, UPPER_FACE_BLENDSHAPES
+from test_grpc_server import GOFORWARD, SHORT, grpc_app, pb2_grpc
+from test_grpc_streaming import collect, requests
+
+METHOD = "/nvidia_ace.services.a2f_controller.v1.A2FControllerService/ProcessAudioStream"
+CAPITALISED = [n[0].upper() + n[1:] for n in ARKIT_BLENDSHAPES]
+
+
+@pytest.fixture(scope="module")
+def nv(tmp_path_factory):
+    """NVIDIA's message classes, compiled from the shared protos into a pool of their own."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    out = tmp_path_factory.mktemp("a2f") / "a2f.desc"
+    include = f"{grpc_tools.__path__[0]}/_proto"
+    subprocess.run([sys.executable, "-m", "grpc_tools.protoc", f"-I{A2F_PROTOS}", f"-I{include}", "--include_imports",
+                    f"--descriptor_set_out={out}", str(A2F_PROTOS / "nvidia_ace.services.a2f_controller.v1.proto")],
+                   check=True, capture_output=True)  # fmt: skip
+    pool = descriptor_pool.DescriptorPool()
+    for f in descriptor_pb2.FileDescriptorSet.FromString(out.read_bytes()).file:
+        pool.Add(f)
+
+    class NV:
+        pass
+
+    for full in ("nvidia_ace.controller.v1.AudioStream", "nvidia_ace.controller.v1.AnimationDataStream",
+                 "nvidia_ace.controller.v1.AudioStreamHeader", "nvidia_ace.a2f.v1.AudioWithEmotion",
+                 "nvidia_ace.status.v1.Status", "nvidia_ace.audio.v1.AudioHeader"):  # fmt: skip
+        setattr(NV, full.rsplit(".", 1)[1], message_factory.GetMessageClass(pool.FindMessageTypeByName(full)))
+    return NV
+
+
+@pytest.fixture(scope="module")
+def served():
+    """A server whose lookahead (5 s) is longer than the clips: each stream is one window at its end, so repeated
+    streams give the same frames whenever their audio happens to arrive (parameters are compared exactly)."""
+    from test_server_support import free_port as port
+
+    extra = port()
+    with (grpc_app(max_batch_wait=0.0, a2f_port=extra, a2f_max_buffer_seconds=3.0, stream_lookahead_seconds=5.0)
+          as (_, channel),
+          grpc.insecure_channel(f"127.0.0.1:{extra}") as a2f_channel):  # fmt: skip
+        grpc.channel_ready_future(a2f_channel).result(timeout=30)
+        yield channel, a2f_channel
+
+
+def pcm16(path):
+    data, rate = sf.read(str(path), dtype="int16")
+    return data.tobytes(), rate
+
+
+def a2f_messages(nv, audio: bytes, rate: int, chunk_s: float = 0.1, header=None, end: bool = True, bits: int = 16,
+                 channels: int = 1):  # fmt: skip
+    if header is None:
+        header = nv.AudioStreamHeader()
+    header.audio_header.CopyFrom(nv.AudioHeader(audio_format=0, channel_count=channels, samples_per_second=rate,
+                                                bits_per_sample=bits))  # fmt: skip
+    yield nv.AudioStream(audio_stream_header=header)
+    step = int(chunk_s * rate) * 2
+    for i in range(0, len(audio), step):
+        yield nv.AudioStream(audio_with_emotion=nv.AudioWithEmotion(audio_buffer=audio[i : i + step]))
+    if end:
+        yield nv.AudioStream(end_of_audio=nv.AudioStream.EndOfAudio())
+
+
+def call(nv, channel, messages):
+    rpc = channel.stream_stream(METHOD, request_serializer=lambda m: m.SerializeToString(),
+                                response_deserializer=nv.AnimationDataStream.FromString)  # fmt: skip
+    return list(rpc(messages, timeout=120))
+
+
+def parse(responses):
+    """(header, T × 52 weights, time codes, audio bytes, event, status), asserting A2F-3D's order."""
+    kinds = [r.WhichOneof("stream_part") for r in responses]
+    assert kinds[0] == "animation_data_stream_header" and kinds[-2:] == ["event", "status"]
+    assert set(kinds[1:-2]) == {"animation_data"}
+    frames = [r.animation_data for r in responses[1:-2]]
+    weights = np.array([f.skel_animation.blend_shape_weights[0].values for f in frames], np.float32)
+    times = [f.skel_animation.blend_shape_weights[0].time_code for f in frames]
+    assert times == [f.audio.time_code for f in frames]
+    audio = b"".join(f.audio.audio_buffer for f in frames)
+    return responses[0].animation_data_stream_header, weights, times, audio, responses[-2].event, responses[-1].status
+
+
+def stream_animate(channel, clip):
+    audio, rate = pcm16(clip[0])
+    stub = pb2_grpc.AnimatorStub(channel)
+    _, frames, _ = collect(stub.StreamAnimate(requests(audio, rate), timeout=120))
+    return np.array([f.weights for f in frames], np.float32)
+
+
+def test_an_a2f_client_gets_header_frames_event_and_status(nv, served):
+    audio, rate = pcm16(GOFORWARD[0])
+    t0 = time.time()
+    header, weights, times, sent_back, event, status = parse(call(nv, served[1], a2f_messages(nv, audio, rate)))
+    assert list(header.skel_animation_header.blend_shapes) == CAPITALISED and not header.skel_animation_header.joints
+    assert header.audio_header.samples_per_second == rate and header.audio_header.bits_per_sample == 16
+    assert abs(header.start_time_code_since_epoch - t0) < 30
+    assert len(weights) == round(GOFORWARD[2] * 25) and weights.shape[1] == 52
+    np.testing.assert_allclose(times, np.arange(len(weights)) / 25.0, atol=1e-9)
+    assert audio.startswith(sent_back) and len(audio) - len(sent_back) <= 2 * rate // 25  # each frame's own audio
+    assert event.event_type == 0  # END_OF_A2F_AUDIO_PROCESSING
+    assert status.code == nv.Status.Code.Value("SUCCESS") and "frames" in status.message
+
+
+def test_the_frames_are_stream_animate_s(nv, served):
+    """To 1e-5, after the names are mapped (one window each: see ``served``)."""
+    channel, a2f_channel = served
+    audio, rate = pcm16(GOFORWARD[0])
+    _, weights, *_ = parse(call(nv, a2f_channel, a2f_messages(nv, audio, rate)))
+    np.testing.assert_allclose(weights, stream_animate(channel, GOFORWARD), atol=1e-5)
+
+
+def test_frames_leave_while_the_audio_is_still_coming(nv):
+    """Real-time pace: the first frame arrives long before the audio ends (the engine's lookahead, not the clip)."""
+    audio, rate = pcm16(GOFORWARD[0])
+    t0 = time.monotonic()
+
+    def paced():
+        for message in a2f_messages(nv, audio, rate):
+            yield message
+            if message.WhichOneof("stream_part") == "audio_with_emotion":
+                time.sleep(len(message.audio_with_emotion.audio_buffer) / 2 / rate)
+
+    first_frame = None
+    with grpc_app(max_batch_wait=0.0) as (_, channel):  # the default 0.3 s lookahead
+        rpc = channel.stream_stream(METHOD, request_serializer=lambda m: m.SerializeToString(),
+                                    response_deserializer=nv.AnimationDataStream.FromString)  # fmt: skip
+        for r in rpc(paced(), timeout=120):
+            if first_frame is None and r.WhichOneof("stream_part") == "animation_data":
+                first_frame = time.monotonic() - t0
+    assert first_frame is not None and first_frame < GOFORWARD[2] - 1.0
+
+
+def test_the_header_s_parameters_act(nv, served):
+    channel = served[0]
+    audio, rate = pcm16(GOFORWARD[0])
+    _, base, *_ = parse(call(nv, channel, a2f_messages(nv, audio, rate)))
+    upper = [ARKIT_BLENDSHAPES.index(n) for n in UPPER_FACE_BLENDSHAPES]
+    lower = [k for k in range(52) if k not in upper]
+    a, b = sorted(lower, key=lambda k: -base[:, k].mean())[:2]  # the test model's two busiest lower-face channels
+    assert base[:, a].max() > 0.05 and np.abs(base[:, upper]).max() > 0
+
+    header = nv.AudioStreamHeader()
+    header.blendshape_params.bs_weight_multipliers[CAPITALISED[a]] = 30.0
+    header.blendshape_params.bs_weight_offsets[CAPITALISED[b]] = -1.0
+    _, got, *_ = parse(call(nv, channel, a2f_messages(nv, audio, rate, header=header)))
+    np.testing.assert_allclose(got[:, a], base[:, a] * 30.0, atol=1e-5)
+    np.testing.assert_allclose(got[:, b], base[:, b] - 1.0, atol=1e-6)  # unclamped by default, as A2F-3D
+    others = [k for k in range(52) if k not in (a, b)]
+    np.testing.assert_allclose(got[:, others], base[:, others], atol=1e-6)
+    header.blendshape_params.enable_clamping_bs_weight = True
+    _, clamped, *_ = parse(call(nv, channel, a2f_messages(nv, audio, rate, header=header)))
+    np.testing.assert_allclose(clamped[:, a], np.clip(base[:, a] * 30.0, 0, 1), atol=1e-5)
+    assert clamped[:, a].max() == 1.0 and clamped[:, b].max() == 0.0
+
+    face = nv.AudioStreamHeader()
+    face.face_params.float_params["upperFaceStrength"] = 0.0
+    face.face_params.float_params["lowerFaceStrength"] = 0.5
+    _, scaled, *_ = parse(call(nv, channel, a2f_messages(nv, audio, rate, header=face)))
+    assert np.abs(scaled[:, upper]).max() == 0.0
+    np.testing.assert_allclose(scaled[:, lower], base[:, lower] * 0.5, atol=1e-6)
+
+    smooth = nv.AudioStreamHeader()
+    smooth.face_params.float_params["lowerFaceSmoothing"] = 0.1
+    _, smoothed, *_ = parse(call(nv, channel, a2f_messages(nv, audio, rate, header=smooth)))
+    assert np.abs(np.diff(smoothed[:, a])).sum() < 0.8 * np.abs(np.diff(base[:, a])).sum()
+    np.testing.assert_allclose(smoothed[:, upper], base[:, upper], atol=1e-6)  # only the lower face's
+
+
+def test_what_speechmesh_cannot_honour_is_named_in_a_warning(nv, served):
+    audio, rate = pcm16(SHORT[0])
+    header = nv.AudioStreamHeader()
+    header.face_params.float_params["faceMaskLevel"] = 0.6
+    header.emotion_params.beginning_emotion["joy"] = 1.0
+    *_, status = parse(call(nv, served[0], a2f_messages(nv, audio, rate, header=header)))
+    assert status.code == nv.Status.Code.Value("WARNING")
+    assert "faceMaskLevel" in status.message and "emotion" in status.message
+
+
+def _error(nv, channel, messages):
+    rpc = channel.stream_stream(METHOD, request_serializer=lambda m: m.SerializeToString(),
+                                response_deserializer=nv.AnimationDataStream.FromString)  # fmt: skip
+    responses = []
+    with pytest.raises(grpc.RpcError) as info:
+        for r in rpc(messages, timeout=60):
+            responses.append(r)
+    assert responses and responses[-1].WhichOneof("stream_part") == "status"
+    assert responses[-1].status.code == nv.Status.Code.Value("ERROR")
+    assert responses[-1].status.message == info.value.details()
+    return info.value.code(), info.value.details()
+
+
+def test_bad_streams_end_with_an_error_status_that_says_what_to_fix(nv, served):
+    channel = served[0]
+    audio, rate = pcm16(SHORT[0])
+    cases = [
+        (a2f_messages(nv, audio, rate, bits=8), "16-bit"),
+        (a2f_messages(nv, audio, rate, channels=2), "mono"),
+        (a2f_messages(nv, audio, 8000), "16000"),
+        (iter([nv.AudioStream(audio_with_emotion=nv.AudioWithEmotion(audio_buffer=audio))]), "AudioStreamHeader"),
+        (iter([*a2f_messages(nv, audio, rate, end=False), nv.AudioStream(audio_stream_header=nv.AudioStreamHeader())]),
+         "once"),
+        (iter([*a2f_messages(nv, audio, rate), nv.AudioStream(audio_with_emotion=nv.AudioWithEmotion(audio_buffer=audio))]),
+         "after EndOfAudio"),
+        (a2f_messages(nv, audio * 4, rate, chunk_s=4.0), "at most 3 s"),  # the buffer limit (3 s in this server)
+    ]  # fmt: skip
+    bad_name = nv.AudioStreamHeader()
+    bad_name.blendshape_params.bs_weight_multipliers["jaw_open"] = 2.0
+    cases.append((a2f_messages(nv, audio, rate, header=bad_name), "JawOpen"))
+    for messages, fix in cases:
+        code, details = _error(nv, channel, messages)
+        assert code == grpc.StatusCode.INVALID_ARGUMENT, details
+        assert fix in details, details
+    _, weights, *_ = parse(call(nv, channel, a2f_messages(nv, audio, rate)))  # and it keeps serving
+    assert len(weights) == round(SHORT[2] * 25)
+
+
+def test_a_96_to_144_khz_stream_is_resampled(nv, served):
+    audio, rate = pcm16(SHORT[0])
+    x = np.frombuffer(audio, "<i2").astype(np.float32)
+    up = np.interp(np.arange(len(x) * 9) / 9, np.arange(len(x)), x).astype("<i2").tobytes()  # 144 kHz
+    *_, status = parse(call(nv, served[0], a2f_messages(nv, up, rate * 9)))
+    assert status.code == nv.Status.Code.Value("SUCCESS")
+
+
+def test_the_product_speaks_nvidia_s_protos_byte_for_byte():
+    from pathlib import Path
+
+    ours = Path(__file__).resolve().parents[1] / "proto" / "a2f"
+    for name in sorted(p.name for p in ours.glob("*.proto")):
+        assert (ours / name).read_bytes() == (A2F_PROTOS / name).read_bytes(), name
+    assert "SPDX-License-Identifier: Apache-2.0" in (ours / "nvidia_ace.controller.v1.proto").read_text()
