@@ -79,3 +79,49 @@ def test_bad_packets_are_refused():
 def test_unknown_channels_are_left_at_zero():
     values = to_live_link_values([0.7, 0.2], ["jawOpen", "someoneElsesShape"])
     assert values[ARKIT_NAMES.index("JawOpen")] == pytest.approx(0.7) and np.count_nonzero(values) == 1
+
+
+def test_the_client_streams_a_wav_into_live_link(receiver, tmp_path, capsys):
+    """`speechmesh-client stream AUDIO --grpc … --livelink …` against a real server: one packet per frame, at the
+    frame's pace, carrying the stream's weights."""
+    import json
+    import threading
+
+    from speechmesh_client.cli import main
+
+    from client_live_server import live_server
+    from shared_data import SPEECH
+
+    server = live_server()
+    packets: list[tuple[float, bytes]] = []
+    done = threading.Event()
+
+    def listen():
+        while not done.is_set():
+            try:
+                data, _ = receiver.recvfrom(2048)
+            except TimeoutError:
+                continue
+            packets.append((time.perf_counter(), data))
+
+    receiver.settimeout(0.2)
+    thread = threading.Thread(target=listen, daemon=True)
+    thread.start()
+    out = tmp_path / "frames.json"
+    clip = SPEECH / "cmusphinx_goforward.wav"
+    code = main(["stream", str(clip), "--grpc", server.grpc_target, "--livelink",
+                 f"127.0.0.1:{receiver.getsockname()[1]}", "--subject", "Speaker_2", "-o", str(out)])  # fmt: skip
+    time.sleep(0.3)
+    done.set()
+    thread.join(timeout=5)
+    assert code == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    frames = json.loads(out.read_text())
+    assert report["livelink"]["sent"] == len(frames["frames"]) == len(packets) == report["frames"]
+    faces = [PyLiveLinkFace.decode(data)[1] for _, data in packets]
+    assert {f.name for f in faces} == {"Speaker_2"} and {f.fps for f in faces} == {25}
+    jaw = frames["names"].index("jawOpen")
+    sent_jaw = [f["weights"][jaw] for f in frames["frames"]]
+    np.testing.assert_allclose([f.get_blendshape(FaceBlendShape.JawOpen) for f in faces], sent_jaw, atol=1e-6)
+    gaps = np.diff([t for t, _ in packets])
+    assert np.median(gaps) == pytest.approx(0.04, abs=0.01)  # paced at 25 fps, not a burst

@@ -72,6 +72,12 @@ def cmd_stream(args: argparse.Namespace) -> int:
     started = time.monotonic()
     first = None
     frames = []
+    sender = None
+    if args.livelink:
+        from .livelink import DEFAULT_PORT, LiveLinkSender
+
+        host, _, port = args.livelink.rpartition(":") if ":" in args.livelink else (args.livelink, "", "")
+        sender = LiveLinkSender(host.strip("[]"), int(port or DEFAULT_PORT), subject=args.subject)
     with GrpcClient(args.grpc, api_key=args.api_key, timeout=args.timeout) as client:
         stream = client.stream_animate(args.file, realtime=args.realtime, chunk_seconds=args.chunk_ms / 1000.0,
                                        style=_style(args.style), content=args.content, text=args.text,
@@ -79,6 +85,14 @@ def cmd_stream(args: argparse.Namespace) -> int:
         for frame in stream:
             first = first if first is not None else frame.received - started
             frames.append(frame)
+            if sender is not None and frame.weights is not None and stream.header is not None:
+                # frames leave at their own time after the audio's start, a fixed playout delay behind it (the
+                # lookahead and a margin for compute), so that they are evenly spaced however they arrive
+                delay = args.livelink_delay
+                if delay is None:
+                    delay = (stream.header.lookahead_seconds if args.realtime else 0.0) + 0.15
+                sender.fps = stream.header.fps
+                sender.send_at(started + delay, frame.time, frame.weights, stream.header.blendshape_names)
             if args.jsonl:
                 values = frame.weights if frame.weights is not None else frame.offsets
                 print(json.dumps({"index": frame.index, "time": frame.time,
@@ -95,6 +109,13 @@ def cmd_stream(args: argparse.Namespace) -> int:
               "server_first_frame_latency_s": status.first_frame_latency if status else None,
               "audio_seconds": status.audio_seconds if status else None,
               "windows": status.windows if status else None, "notes": status.notes if status else []}  # fmt: skip
+    if sender is not None:
+        late = sorted(sender.sent_late_s)
+        report["livelink"] = {"sent": len(late), "subject": sender.subject,
+                              "late_ms_p50": round(1000 * late[len(late) // 2], 3) if late else None,
+                              "late_ms_p99": round(1000 * late[min(len(late) - 1, int(0.99 * len(late)))], 3)
+                              if late else None}  # fmt: skip
+        sender.close()
     print(json.dumps(report), file=sys.stderr if args.jsonl else sys.stdout)
     return 0
 
@@ -134,6 +155,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lookahead", type=float, help="seconds of lookahead (default: the server's)")
     p.add_argument("--jsonl", action="store_true", help="print each frame as a JSON line (the summary to stderr)")
     p.add_argument("-o", "--out", help="write every frame as JSON here")
+    p.add_argument(
+        "--livelink",
+        metavar="HOST[:PORT]",
+        help="also send every frame to Unreal's Live Link Face source here (UDP; port 11111 by default)",
+    )
+    p.add_argument("--subject", default="speechmesh", help="the Live Link subject name (default speechmesh)")
+    p.add_argument("--livelink-delay", type=float,
+                   help="seconds behind the audio's start that frames leave (default: the lookahead + 0.15 s with "
+                        "--realtime, else 0.15 s)")  # fmt: skip
     p.set_defaults(func=cmd_stream)
     return parser
 
