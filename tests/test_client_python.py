@@ -69,6 +69,20 @@ def test_rest_result_carries_arrays_names_words_and_metadata(reference):
     assert "model" in r.timings
 
 
+def test_the_engine_formats_decode_to_the_same_weights(rest, reference):
+    """Live Link Face CSV and Audio2Face's JSON by name over REST: the client reads the weights back, and keeps the
+    file's bytes to save as they are."""
+    path, text, _ = SHORT
+    csv_result = rest.animate(path, text=text, format="csv", content="weights")
+    np.testing.assert_array_equal(csv_result.weights, reference.weights)  # 9 digits: float32 exactly
+    assert csv_result.blendshape_names == reference.blendshape_names and csv_result.media_type == "text/csv"
+    assert csv_result.file.startswith(b"Timecode,BlendShapeCount,EyeBlinkLeft,")
+    a2f = rest.animate(path, text=text, format="a2f.json", content="weights")
+    np.testing.assert_allclose(a2f.weights, reference.weights, atol=6e-7)
+    assert a2f.blendshape_names == reference.blendshape_names and a2f.fps == 25.0
+    assert json.loads(a2f.file)["facsNames"][17] == "JawOpen"
+
+
 def test_async_rest_gives_the_same_numbers(server, reference):
     path, text, _ = SHORT
 

@@ -22,6 +22,8 @@ SUFFIXES = {"usd": "usdc", **{f: f for f in (*ARRAY_FORMATS, *FILE_FORMATS)}}
 
 
 def format_of(path: str) -> str:
+    if path.lower().endswith(".a2f.json"):
+        return "a2f.json"
     suffix = Path(path).suffix.lower().lstrip(".")
     if suffix not in SUFFIXES:
         raise SystemExit(f"speechmesh-client: cannot tell the format from {path!r}; name it with one of "

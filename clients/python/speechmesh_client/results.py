@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 ARRAY_FORMATS = ("npz", "npy", "f32", "json")  # formats whose bodies decode to arrays
-FILE_FORMATS = ("glb", "gltf", "usda", "usdc", "usdz")
+FILE_FORMATS = ("glb", "gltf", "usda", "usdc", "usdz", "csv", "a2f.json")  # kept as bytes too, for save()
 CONTENT_KEYS = ("offsets", "vertices", "weights")
 
 
@@ -215,7 +215,8 @@ def _f32(value: Any) -> np.ndarray:
 
 
 def decode_body(result: AnimationResult, fmt: str, body: bytes) -> AnimationResult:
-    """Fill ``result``'s arrays from a json/npz/npy/f32 body (other formats stay bytes in ``result.file``)."""
+    """Fill ``result``'s arrays from a json/npz/npy/f32/csv/a2f.json body (glb and USD stay bytes in
+    ``result.file``; csv and a2f.json keep their bytes there too, for writing out as they are)."""
     content = result.extra.get("content") or "all"
     if fmt == "json":
         doc = json.loads(body)
@@ -238,6 +239,16 @@ def decode_body(result: AnimationResult, fmt: str, body: bytes) -> AnimationResu
         _apply_metadata(result, arrays.pop("metadata", {}) or {})
         arrays.pop("times", None)  # times = index / fps: the property recomputes them
         result.extra.update(arrays)
+    elif fmt == "csv":  # a Live Link Face take: Timecode, BlendShapeCount, 52 capitalised shapes, head and eyes
+        rows = [line.split(",") for line in body.decode("utf-8").splitlines() if line.strip()]
+        header, shapes = rows[0], slice(2, 54)
+        result.blendshape_names = [n[:1].lower() + n[1:] for n in header[shapes]]
+        result.weights = _f32([[float(v) for v in row[shapes]] for row in rows[1:]])
+    elif fmt == "a2f.json":  # Audio2Face's blendshape export
+        doc = json.loads(body)
+        result.weights = _f32(doc["weightMat"]).reshape(int(doc["numFrames"]), int(doc["numPoses"]))
+        result.blendshape_names = [n[:1].lower() + n[1:] for n in doc["facsNames"]]
+        result.fps = float(doc["exportFps"])
     elif fmt in ("npy", "f32"):
         if fmt == "npy":
             array = np.load(io.BytesIO(body), allow_pickle=False)
