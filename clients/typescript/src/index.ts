@@ -24,7 +24,7 @@ export type ProblemKind = NonNullable<Problem["kind"]>;
 export type StylesResponse = paths["/v1/styles"]["get"]["responses"][200]["content"]["application/json"];
 
 /** The formats whose bodies this client decodes into arrays; each must be one the schema lists. */
-export const ARRAY_FORMATS = ["json", "npz", "npy", "f32"] as const satisfies readonly Format[];
+export const ARRAY_FORMATS = ["json", "npz", "npy", "f32", "csv", "a2f.json"] as const satisfies readonly Format[];
 
 export interface Word {
   word: string;
@@ -239,7 +239,10 @@ function text(value: NpyValue | undefined): string | undefined {
   return value && "strings" in value ? value.strings[0] : undefined;
 }
 
-/** Fill a result's arrays from a json/npz/npy/f32 body. */
+/** ARKit's camelCase name from Live Link's and Audio2Face's capitalised one (EyeBlinkLeft -> eyeBlinkLeft). */
+const camel = (name: string): string => name.charAt(0).toLowerCase() + name.slice(1);
+
+/** Fill a result's arrays from a json/npz/npy/f32 body, a Live Link Face CSV or Audio2Face's blendshape JSON. */
 export async function decodeBody(result: AnimationResult, content: Content): Promise<AnimationResult> {
   const body = result.file;
   const single = content === "all" ? "weights" : content;
@@ -272,6 +275,23 @@ export async function decodeBody(result: AnimationResult, content: Content): Pro
     if (words) result.words = JSON.parse(words) as Word[];
     const meta = text(arrays.get("metadata"));
     if (meta) applyMetadata(result, JSON.parse(meta) as Record<string, unknown>);
+  } else if (result.format === "csv") {
+    // Timecode, BlendShapeCount, the 52 shapes, then head and eye rotations
+    const rows = new TextDecoder().decode(body).split(/\r?\n/).filter((line) => line.trim() !== "");
+    const names = (rows[0] ?? "").split(",").slice(2, 54);
+    const weights = new Float32Array((rows.length - 1) * names.length);
+    rows.slice(1).forEach((row, i) => weights.set(row.split(",").slice(2, 54).map(Number), i * names.length));
+    Object.assign(result, { blendshapeNames: names.map(camel), weights, frameCount: rows.length - 1 });
+    result.shapes.weights = [rows.length - 1, names.length];
+  } else if (result.format === "a2f.json") {
+    const doc = JSON.parse(new TextDecoder().decode(body)) as {
+      exportFps: number; numPoses: number; numFrames: number; facsNames: string[]; weightMat: number[][];
+    }; // prettier-ignore
+    const weights = new Float32Array(doc.numFrames * doc.numPoses);
+    doc.weightMat.forEach((row, i) => weights.set(row, i * doc.numPoses));
+    Object.assign(result, { fps: doc.exportFps, frameCount: doc.numFrames, blendshapeNames: doc.facsNames.map(camel),
+                            weights }); // prettier-ignore
+    result.shapes.weights = [doc.numFrames, doc.numPoses];
   } else if (result.format === "npy") {
     const value = readNpy(body);
     result[single] = floats(value);

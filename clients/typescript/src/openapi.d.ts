@@ -175,7 +175,7 @@ export interface operations {
                      * @example glb
                      * @enum {string}
                      */
-                    format?: "npz" | "npy" | "f32" | "json" | "glb" | "usda" | "usdc" | "usdz";
+                    format?: "npz" | "npy" | "f32" | "json" | "glb" | "usda" | "usdc" | "usdz" | "csv" | "a2f.json";
                     /**
                      * Backend
                      * @description model (the joint audio-text network) or procedural (the rule rig, needs no model); default: the server's
@@ -251,7 +251,7 @@ export interface operations {
                      * @example glb
                      * @enum {string}
                      */
-                    format?: "npz" | "npy" | "f32" | "json" | "glb" | "usda" | "usdc" | "usdz";
+                    format?: "npz" | "npy" | "f32" | "json" | "glb" | "usda" | "usdc" | "usdz" | "csv" | "a2f.json";
                     /**
                      * Backend
                      * @description model (the joint audio-text network) or procedural (the rule rig, needs no model); default: the server's
@@ -363,6 +363,7 @@ export interface operations {
                     "model/gltf-binary": string;
                     "model/vnd.usda": string;
                     "model/vnd.usdz+zip": string;
+                    "text/csv": string;
                     "application/json": Record<string, never>;
                 };
             };

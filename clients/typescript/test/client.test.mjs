@@ -63,6 +63,21 @@ test("f32, npy and npz decode to the same weights as json; npz carries offsets t
   assert.equal(npz.metadata.word_source, "alignment");
 });
 
+test("Live Link Face CSV and Audio2Face JSON decode to the same weights as f32", { skip }, async () => {
+  const blob = await audio();
+  const f32 = await client.animate({ audio: blob, text: TEXT, format: "f32", content: "weights" });
+  const csv = await client.animate({ audio: blob, text: TEXT, format: "csv", content: "weights" });
+  const a2f = await client.animate({ audio: blob, text: TEXT, format: "a2f.json", content: "weights" });
+  assert.equal(maxDiff(csv.weights, f32.weights), 0, "9 significant digits: float32 exactly");
+  assert.ok(maxDiff(a2f.weights, f32.weights) <= 6e-7, "a2f.json rounds to 6 decimals");
+  assert.deepEqual(csv.blendshapeNames, f32.blendshapeNames);
+  assert.deepEqual(a2f.blendshapeNames, f32.blendshapeNames);
+  assert.deepEqual(csv.shapes.weights, [f32.frameCount, 52]);
+  assert.equal(a2f.fps, 25);
+  assert.equal(csv.mediaType, "text/csv");
+  assert.ok(new TextDecoder().decode(csv.file).startsWith("Timecode,BlendShapeCount,EyeBlinkLeft,"));
+});
+
 test("glb comes back as bytes with the header metadata", { skip }, async () => {
   const r = await client.animate({ audio: await audio(), text: TEXT, format: "glb" });
   assert.equal(new TextDecoder().decode(r.file.subarray(0, 4)), "glTF");
