@@ -192,11 +192,12 @@ def glb_morph_targets(data: bytes) -> tuple[dict, np.ndarray]:
 
 
 def test_formats_contents_and_media_types_are_the_documented_ones():
-    assert FORMATS == ("npz", "npy", "f32", "json", "glb", "usda", "usdc", "usdz")
+    assert FORMATS == ("npz", "npy", "f32", "json", "glb", "usda", "usdc", "usdz", "csv", "a2f.json")
     assert CONTENTS == ("offsets", "vertices", "weights", "all")
     assert set(MEDIA_TYPES) == set(FORMATS)
     assert MEDIA_TYPES["glb"] == "model/gltf-binary" and MEDIA_TYPES["usdz"] == "model/vnd.usdz+zip"
     assert MEDIA_TYPES["json"] == "application/json" and MEDIA_TYPES["usda"] == "model/vnd.usda"
+    assert MEDIA_TYPES["csv"] == "text/csv" and MEDIA_TYPES["a2f.json"] == "application/json"
 
 
 def test_format_from_extension():
@@ -241,7 +242,7 @@ def test_every_format_on_both_spaces_and_templates(node, tmp_path, grid, ict):
             tag = f"{tpl.name}-{'weights' if anim.weights is not None else 'vertex'}"
             for fmt in FORMATS:
                 content = "offsets" if fmt in ("npy", "f32") else "all"
-                if fmt == "json" and anim.weights is None:
+                if fmt in ("json", "csv", "a2f.json") and anim.weights is None:  # weights-only formats
                     with pytest.raises(UnsupportedContentError):
                         encode(anim, fmt, content)
                     continue
@@ -257,6 +258,10 @@ def test_every_format_on_both_spaces_and_templates(node, tmp_path, grid, ict):
                     np.testing.assert_array_equal(decode_f32(enc.data, enc.metadata["shape"]), anim.offsets)
                 elif fmt == "json":
                     assert json.loads(enc.data)["names"] == tpl.basis_names
+                elif fmt == "a2f.json":
+                    assert json.loads(enc.data)["numFrames"] == anim.n_frames
+                elif fmt == "csv":
+                    assert enc.data.decode().count("\n") == anim.n_frames + 1  # the header and a row per frame
                 elif fmt == "glb":
                     glbs[tag] = enc.data
                     names = tpl.basis_names if anim.weights is not None else None

@@ -67,6 +67,17 @@ def require_weights(animation: Animation, fmt: str) -> np.ndarray:
     return np.asarray(animation.weights, dtype=np.float32)
 
 
+def weights_only(animation: Animation, content: str, fmt: str) -> np.ndarray:
+    """The weights of a format that carries nothing else (json, csv, a2f.json), or the error that says where
+    offsets and vertices go instead."""
+    check_content(content)
+    if content in ("offsets", "vertices"):
+        raise UnsupportedContentError(
+            f"{fmt} carries blendshape weights only; for {content} choose npz, npy, f32, glb or a USD format."
+        )
+    return require_weights(animation, fmt)
+
+
 def weight_names(animation: Animation) -> list[str]:
     """Channel names; the template's basis names, or ``w0, w1, ...``, when the animation names none."""
     k = 0 if animation.weights is None else int(animation.weights.shape[1])

@@ -8,15 +8,7 @@ import numpy as np
 
 from ..animation import Animation
 from ..words import words_to_json
-from .base import (
-    MEDIA_TYPES,
-    Encoded,
-    UnsupportedContentError,
-    base_metadata,
-    check_content,
-    require_weights,
-    weight_names,
-)
+from .base import MEDIA_TYPES, Encoded, base_metadata, weight_names, weights_only
 
 SCHEMA = "speechmesh.weights/1"
 DECIMALS = 6  # weights live in [0, 1]: 1e-6 is far below anything visible and keeps the text short
@@ -27,12 +19,7 @@ def encode_json(animation: Animation, content: str = "all") -> Encoded:
 
     ``weights[i][k]`` is channel ``names[k]`` at ``times[i] = i / fps`` seconds, rounded to 6 decimals.
     """
-    check_content(content)
-    if content in ("offsets", "vertices"):
-        raise UnsupportedContentError(
-            f"json carries blendshape weights only; for {content} choose npz, npy, f32, glb or a USD format."
-        )
-    weights = require_weights(animation, "json")
+    weights = weights_only(animation, content, "json")
     names = weight_names(animation)
     doc = {
         "schema": SCHEMA,

@@ -16,23 +16,15 @@ import numpy as np
 
 from ..animation import Animation
 from ..face.arkit import ARKIT_BLENDSHAPES, LIVE_LINK_HEAD_AND_EYES, arkit_columns, capitalised
-from .base import (
-    MEDIA_TYPES,
-    Encoded,
-    UnsupportedContentError,
-    base_metadata,
-    check_content,
-    require_weights,
-    weight_names,
-)
+from .base import MEDIA_TYPES, Encoded, UnsupportedContentError, base_metadata, weight_names, weights_only
 
 HEADER = ["Timecode", "BlendShapeCount", *(capitalised(n) for n in ARKIT_BLENDSHAPES), *LIVE_LINK_HEAD_AND_EYES]
 VALUE_COUNT = len(ARKIT_BLENDSHAPES) + len(LIVE_LINK_HEAD_AND_EYES)  # 61, as the app's UDP packet has too
 
 
-def arkit_weights(animation: Animation, fmt: str) -> np.ndarray:
+def arkit_weights(animation: Animation, content: str, fmt: str) -> np.ndarray:
     """T × 52 weights in ARKit order (0 for a shape the animation lacks); refused when it names none of them."""
-    given = require_weights(animation, fmt)
+    given = weights_only(animation, content, fmt)
     columns = arkit_columns(weight_names(animation))
     if all(c is None for c in columns):
         raise UnsupportedContentError(
@@ -56,10 +48,7 @@ def timecode(seconds: float, fps: float) -> str:
 
 
 def encode_csv(animation: Animation, content: str = "all") -> Encoded:
-    check_content(content)
-    if content in ("offsets", "vertices"):
-        raise UnsupportedContentError(f"csv carries blendshape weights only; for {content} choose npz, glb or USD.")
-    weights = arkit_weights(animation, "csv")
+    weights = arkit_weights(animation, content, "csv")
     fps = float(animation.fps)
     buf = io.StringIO()
     buf.write(",".join(HEADER) + "\n")
