@@ -294,7 +294,6 @@ class A2FControllerServicer:
                 str(exc).replace("EndOfStream", "EndOfAudio").replace("StreamConfig", "AudioStreamHeader")
             ) from None
 
-
     @staticmethod
     async def _nothing_after_the_end(messages, wait_s: float = 0.2) -> None:
         """A message after EndOfAudio is an error, not something to drop: look for one before the status (briefly,
