@@ -41,6 +41,19 @@ def test_long_notes_keep_their_json_whole_and_say_how_many_were_left_out():
     assert "X-Notes-Omitted" not in short and json.loads(short["X-Notes"]) == ["one"]
 
 
+def test_an_avatar_s_long_name_lists_stay_whole_json_too():
+    from speechmesh.exporters.base import Encoded
+
+    anim = _animation([])
+    unmatched = [f"Character1_Head_Blendshape_{i:03d}_with_a_long_name" for i in range(200)]  # ~9 000 characters
+    encoded = Encoded(b"glTF", "model/gltf-binary", "glb",
+                      {"space": "avatar", "unmatched_targets": unmatched, "missing_channels": ["tongueOut"]})  # fmt: skip
+    headers = result_headers(anim, encoded, "all", "rid")
+    kept = json.loads(headers["X-Avatar-Unmatched"])  # was cut at 4000 characters mid-JSON
+    assert kept == unmatched[: len(kept)] and int(headers["X-Avatar-Unmatched-Omitted"]) == len(unmatched) - len(kept)
+    assert json.loads(headers["X-Avatar-Missing"]) == ["tongueOut"] and "X-Avatar-Missing-Omitted" not in headers
+
+
 def _client_result(headers: dict[str, str]):
     from speechmesh_client import NotesOmittedWarning
     from speechmesh_client.rest import build_animate, read_animate

@@ -53,7 +53,7 @@ MAX_HEADER_JSON = 6000  # bytes of words JSON that still go in a header; longer 
 RESULT_HEADERS = ["X-Request-ID", "X-Frame-Count", "X-FPS", "X-Duration", "X-Shape", "X-Content", "X-Model",
                   "X-Backend", "X-Blendshape-Names", "X-Word-Source", "X-Text-Used", "X-Words", "X-Words-Omitted",
                   "X-Notes", "X-Notes-Omitted", "X-Bilabials-Closed", "X-Avatar-Unmatched", "X-Avatar-Missing",
-                  "Server-Timing", "Retry-After", "Content-Disposition"]  # fmt: skip
+                  "X-Avatar-Unmatched-Omitted", "X-Avatar-Missing-Omitted", "Server-Timing", "Retry-After", "Content-Disposition"]  # fmt: skip
 
 # --- the request: typed models, the schema generated from them --------------------------------------------------
 
@@ -363,10 +363,11 @@ def _shapes(animation: Animation, content: str) -> str:
 
 
 def notes_header(notes: list, limit: int = MAX_HEADER_NOTES) -> tuple[str, int]:
-    """The notes as a JSON list of at most ``limit`` characters, and how many did not fit.
+    """A list (the notes, an avatar's unmatched names) as a JSON list of at most ``limit`` characters, and how many
+    items did not fit.
 
-    Whole notes are dropped from the end (never the JSON cut in the middle, which no client could parse); the
-    count goes in ``X-Notes-Omitted``. json and npz bodies carry every note under ``metadata``.
+    Whole items are dropped from the end (never the JSON cut in the middle, which no client could parse); the
+    count goes in an ``-Omitted`` header beside it. json and npz bodies carry every note under ``metadata``.
     """
     kept = [str(n) for n in notes]
     text = _ascii_json(kept)
@@ -397,8 +398,10 @@ def result_headers(animation: Animation, encoded: Encoded, content: str, request
     if animation.weights is not None:
         headers["X-Blendshape-Names"] = ",".join(animation.weight_names)
     if encoded.metadata.get("space") == "avatar":  # the caller's own avatar: say what it could not follow
-        headers["X-Avatar-Unmatched"] = _ascii_json(encoded.metadata.get("unmatched_targets", []))[:4000]
-        headers["X-Avatar-Missing"] = _ascii_json(encoded.metadata.get("missing_channels", []))[:4000]
+        for header, key in (("X-Avatar-Unmatched", "unmatched_targets"), ("X-Avatar-Missing", "missing_channels")):
+            headers[header], omitted = notes_header(encoded.metadata.get(key, []))
+            if omitted:
+                headers[f"{header}-Omitted"] = str(omitted)
     words = _ascii_json(meta.get("words", []))
     if len(words) <= MAX_HEADER_JSON:
         headers["X-Words"] = words
