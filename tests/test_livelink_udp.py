@@ -125,3 +125,36 @@ def test_the_client_streams_a_wav_into_live_link(receiver, tmp_path, capsys):
     np.testing.assert_allclose([f.get_blendshape(FaceBlendShape.JawOpen) for f in faces], sent_jaw, atol=1e-6)
     gaps = np.diff([t for t, _ in packets])
     assert np.median(gaps) == pytest.approx(0.04, abs=0.01)  # paced at 25 fps, not a burst
+
+
+def test_the_server_forwards_every_stream_to_live_link(receiver):
+    """`speechmesh serve --livelink-forward HOST:PORT`: a StreamAnimate's frames reach Unreal too, paced."""
+    from test_grpc_server import GOFORWARD, grpc_app, pb2_grpc
+    from test_grpc_streaming import check_frames, collect, pcm, requests
+
+    audio, rate = pcm(GOFORWARD[0])
+    target = f"127.0.0.1:{receiver.getsockname()[1]}"
+    with grpc_app(max_batch_wait=0.0, livelink_forward=target, livelink_subject="Avatar_7") as (_, channel):
+        stream = pb2_grpc.AnimatorStub(channel).StreamAnimate(requests(audio, rate, pace=1.0), timeout=120)
+        header, frames, _ = collect(stream)  # a live source: audio at the pace it is spoken
+        sent = check_frames(frames, len(frames), header.fps)
+        arrivals = []
+        for _ in frames:
+            data, _ = receiver.recvfrom(2048)
+            arrivals.append((time.perf_counter(), PyLiveLinkFace.decode(data)[1]))
+    faces = [f for _, f in arrivals]
+    assert {f.name for f in faces} == {"Avatar_7"} and len(faces) == len(frames)
+    jaw = list(header.blendshape_names).index("jawOpen")
+    np.testing.assert_allclose([f.get_blendshape(FaceBlendShape.JawOpen) for f in faces], sent[:, jaw], atol=1e-6)
+    gaps = np.diff([t for t, _ in arrivals])
+    assert np.median(gaps) == pytest.approx(1 / header.fps, abs=0.015)  # at the frames' pace, not in bursts
+
+
+def test_a_bad_forward_target_is_refused_at_start():
+    from speechmesh.server.livelink_forward import LiveLinkForwardError, parse_target
+
+    assert parse_target("10.0.0.2:11111") == ("10.0.0.2", 11111) and parse_target("unreal-box") == ("unreal-box", 11111)
+    assert parse_target("[::1]:9000") == ("::1", 9000)
+    for bad in ("host:port", "host:0", ":11111"):
+        with pytest.raises(LiveLinkForwardError, match="HOST:PORT"):
+            parse_target(bad)

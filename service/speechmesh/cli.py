@@ -286,6 +286,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", help="default 127.0.0.1")
     p.add_argument("--port", type=int, help="default 8000")
     p.add_argument("--grpc-port", type=int, help="default 50051; 0 turns gRPC off")
+    p.add_argument(
+        "--livelink-forward",
+        metavar="HOST:PORT",
+        help="also send every stream's frames to this Unreal Live Link Face source",
+    )
+    p.add_argument("--livelink-subject", help="the Live Link subject of forwarded streams (default speechmesh)")
     p.add_argument("--a2f-port", type=int, help="also answer Audio2Face-3D clients here (theirs is 52000)")
     p.add_argument("--model-dir", help="model directory (default: the bundled model)")
     p.add_argument("--backend", choices=["model", "procedural"], help="backend of requests that name none")

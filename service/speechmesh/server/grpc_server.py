@@ -50,6 +50,7 @@ from ..text import validate_transcript
 from .a2f import A2FControllerServicer, a2f_handler
 from .common import bearer_matches, check_text_length, resolve_backend
 from .grpc_errors import call_request_id, failure, status_code
+from .livelink_forward import COMPUTE_MARGIN_S, Forwarder, check_forwarding
 from .metrics import Metrics
 from .pool import PoolClosedError, QueueFullError, WorkerPool
 from .problems import MissingAudioError
@@ -447,6 +448,10 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
         clock = {"first_audio": None, "compute": 0.0}
         reader = asyncio.ensure_future(self._read(messages, st, progress, clock))
         first_frame_latency = None
+        forward = None
+        if self.settings.livelink_forward and st.content == "weights":
+            forward = Forwarder(self.settings.livelink_forward, self.settings.livelink_subject, header.fps,
+                                st.names, header.lookahead_seconds + COMPUTE_MARGIN_S)  # fmt: skip
         try:
             while True:
                 if reader.done() and reader.exception() is not None:
@@ -472,8 +477,13 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
                 clock["compute"] += time.perf_counter() - t0
                 if first_frame_latency is None and clock["first_audio"] is not None:
                     first_frame_latency = time.monotonic() - clock["first_audio"]
+                if forward is not None:
+                    for k, row in enumerate(rows):
+                        forward.put(clock["first_audio"], (window.emit_from + k) / state.p.fps, row)
                 yield pb2.StreamAnimateResponse(frames=batch)
         finally:
+            if forward is not None:
+                forward.close()
             reader.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await reader
@@ -631,6 +641,8 @@ async def start_grpc_server(pool: WorkerPool, settings: ServerSettings, metrics:
     reports NOT_SERVING, then lets calls in flight finish for ``grace`` seconds.
     """
     keys = settings.all_api_keys()  # the environment's and the keys file's, as REST
+    if settings.livelink_forward:
+        check_forwarding(settings.livelink_forward)
     options = [
         ("grpc.max_concurrent_streams", settings.grpc_max_streams_per_connection),
         ("grpc.max_receive_message_length", settings.max_upload_bytes + (1 << 20)),  # the audio plus the fields

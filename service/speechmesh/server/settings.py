@@ -33,6 +33,9 @@ class ServerSettings(BaseSettings):
         32, ge=1, description="concurrent gRPC streams one connection may open"
     )
     stream_lookahead_seconds: float = Field(0.3, ge=0, le=5, description="default lookahead of StreamAnimate")
+    livelink_forward: str = Field("", description="also send every weights stream's frames, paced, to this Unreal "
+                                  "Live Link Face source (HOST:PORT; needs the Python client installed)")  # fmt: skip
+    livelink_subject: str = Field("speechmesh", description="the Live Link subject name of forwarded streams")
     a2f_port: int = Field(0, ge=0, le=65535, description="also answer Audio2Face-3D clients on this port (its "
                           "default is 52000); the gRPC port always does. 0: no extra port")  # fmt: skip
     a2f_max_buffer_seconds: float = Field(10.0, gt=0, description="longest AudioWithEmotion buffer (A2F-3D's limit)")
