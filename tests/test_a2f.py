@@ -247,3 +247,49 @@ def test_the_product_speaks_nvidia_s_protos_byte_for_byte():
     for name in sorted(p.name for p in ours.glob("*.proto")):
         assert (ours / name).read_bytes() == (A2F_PROTOS / name).read_bytes(), name
     assert "SPDX-License-Identifier: Apache-2.0" in (ours / "nvidia_ace.controller.v1.proto").read_text()
+
+
+@pytest.mark.parametrize(("param", "value", "channels", "expect"), [
+    ("skinStrength", 0.5, None, lambda base: base * 0.5),
+    ("blinkStrength", 2.0, ["eyeBlinkLeft", "eyeBlinkRight"], lambda base: base * 2.0),
+    ("tongueStrength", 0.0, ["tongueOut"], lambda base: base * 0.0),
+    ("blinkOffset", 0.25, ["eyeBlinkLeft", "eyeBlinkRight"], lambda base: base + 0.25),
+    ("eyelidOpenOffset", 0.25, ["eyeBlinkLeft", "eyeBlinkRight"], lambda base: base - 0.25),
+    ("lipOpenOffset", 0.1, ["jawOpen"], lambda base: base + 0.1),
+    ("upperFaceStrength", 3.0, sorted(UPPER_FACE_BLENDSHAPES), lambda base: base * 3.0),
+])  # fmt: skip
+def test_each_face_parameter_acts_on_its_channels_only(nv, param, value, channels, expect):
+    """The pure step the service applies to every frame (``server.a2f.adjust``), one parameter at a time."""
+    from speechmesh.server.a2f import adjust, adjustments
+
+    rng = np.random.default_rng(0)
+    base = rng.uniform(0, 0.5, (40, 52)).astype(np.float32)
+    header = nv.AudioStreamHeader()
+    header.face_params.float_params[param] = value
+    from speechmesh.server.a2f_proto import messages
+
+    ours = messages().AudioStream.FromString(nv.AudioStream(audio_stream_header=header).SerializeToString())
+    out, _ = adjust(base, adjustments(ours.audio_stream_header), 25.0, None)
+    idx = list(range(52)) if channels is None else [ARKIT_BLENDSHAPES.index(c) for c in channels]
+    rest = [k for k in range(52) if k not in idx]
+    np.testing.assert_allclose(out[:, idx], expect(base[:, idx]), atol=1e-6)
+    np.testing.assert_allclose(out[:, rest], base[:, rest], atol=1e-7)
+
+
+def test_upper_face_smoothing_is_a_causal_low_pass_of_that_time_constant(nv):
+    from speechmesh.server.a2f import adjust, adjustments
+    from speechmesh.server.a2f_proto import messages
+
+    header = nv.AudioStreamHeader()
+    header.face_params.float_params["upperFaceSmoothing"] = 0.2
+    ours = messages().AudioStream.FromString(nv.AudioStream(audio_stream_header=header).SerializeToString())
+    adj = adjustments(ours.audio_stream_header)
+    step = np.zeros((50, 52), np.float32)
+    step[5:] = 1.0
+    out, state = adjust(step[:25], adj, 25.0, None)
+    rest, _ = adjust(step[25:], adj, 25.0, state)  # a stream's second batch carries on from the first
+    out = np.concatenate([out, rest])
+    brow = ARKIT_BLENDSHAPES.index("browInnerUp")
+    assert out[4, brow] == 0.0  # nothing before the step: causal
+    assert out[5 + 5, brow] == pytest.approx(1 - np.exp(-6 / (25 * 0.2)), abs=1e-5)  # 1 − e^(−t/τ) at 6 frames in
+    assert np.array_equal(out[:, ARKIT_BLENDSHAPES.index("jawOpen")], step[:, 0])  # the lower face untouched
