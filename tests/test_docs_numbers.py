@@ -35,6 +35,7 @@ DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 # (document, section heading): why its table's numbers need no results file
 NOT_MEASURED = {
     ("docs/reliability.md", "Limits"): "the server settings' defaults and the HTTP statuses they answer with",
+    ("docs/engines.md", "An Audio2Face-3D client: change the address"): "what each A2F-3D parameter does ([0, 1])",
 }
 
 RESULTS_REF = re.compile(r"results:\s+((?:`docs/results/[\w.-]+\.json`(?:,\s+)?)+)")  # may wrap lines
