@@ -53,8 +53,8 @@ def served():
     from test_server_support import free_port as port
 
     extra = port()
-    with (grpc_app(max_batch_wait=0.0, a2f_port=extra, a2f_max_buffer_seconds=3.0, stream_lookahead_seconds=5.0)
-          as (_, channel),
+    with (grpc_app(max_batch_wait=0.0, a2f_port=extra, a2f_max_buffer_seconds=3.0, a2f_max_clip_seconds=5.0,
+                   stream_lookahead_seconds=5.0) as (_, channel),
           grpc.insecure_channel(f"127.0.0.1:{extra}") as a2f_channel):  # fmt: skip
         grpc.channel_ready_future(a2f_channel).result(timeout=30)
         yield channel, a2f_channel
@@ -220,6 +220,7 @@ def test_bad_streams_end_with_an_error_status_that_says_what_to_fix(nv, served):
         (iter([*a2f_messages(nv, audio, rate), nv.AudioStream(audio_with_emotion=nv.AudioWithEmotion(audio_buffer=audio))]),
          "after EndOfAudio"),
         (a2f_messages(nv, audio * 4, rate, chunk_s=4.0), "at most 3 s"),  # the buffer limit (3 s in this server)
+        (a2f_messages(nv, audio * 6, rate, chunk_s=1.0), "longer than 5 s"),  # the clip limit (5 s in this server)
     ]  # fmt: skip
     bad_name = nv.AudioStreamHeader()
     bad_name.blendshape_params.bs_weight_multipliers["jaw_open"] = 2.0
