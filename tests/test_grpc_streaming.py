@@ -251,7 +251,7 @@ END = pb2.StreamAnimateRequest(end=pb2.EndOfStream())
 
 
 @pytest.mark.parametrize("messages, message", [
-    ([_config(sample_rate=4000), CHUNK, END], "sample_rate 4000 Hz is not supported; send audio at 8000 to 96000"),
+    ([_config(sample_rate=4000), CHUNK, END], "sample_rate 4000 Hz is not supported; send audio at 8000 to 192000"),
     ([_config(encoding=7), CHUNK, END], "send PCM16 or FLOAT32"),
     ([_config(channels=3), CHUNK, END], "send mono or stereo"),
     ([_config(content=pb2.CONTENT_ALL), CHUNK, END], "CONTENT_ALL is for Animate"),

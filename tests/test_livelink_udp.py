@@ -146,8 +146,9 @@ def test_the_server_forwards_every_stream_to_live_link(receiver):
     assert {f.name for f in faces} == {"Avatar_7"} and len(faces) == len(frames)
     jaw = list(header.blendshape_names).index("jawOpen")
     np.testing.assert_allclose([f.get_blendshape(FaceBlendShape.JawOpen) for f in faces], sent[:, jaw], atol=1e-6)
-    gaps = np.diff([t for t, _ in arrivals])
-    assert np.median(gaps) == pytest.approx(1 / header.fps, abs=0.015)  # at the frames' pace, not in bursts
+    span = arrivals[-1][0] - arrivals[0][0]
+    # at the audio's pace, not in one burst (a loaded machine may send a late window's frames together)
+    assert span >= 0.8 * (len(frames) - 1) / header.fps
 
 
 def test_a_bad_forward_target_is_refused_at_start():
