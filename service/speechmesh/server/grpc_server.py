@@ -269,22 +269,29 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
 
     # --- Animate ---
 
-    async def Animate(self, request, context: grpc.aio.ServicerContext):  # noqa: N802 - the proto's name
+    @contextlib.asynccontextmanager
+    async def _rpc(self, method: str, context: grpc.aio.ServicerContext, request_id: str):
+        """One call, observed in the metrics: an error becomes its gRPC status (``grpc_errors.failure``: what to fix,
+        and the problem kind in the trailers), a cancelled call stays cancelled."""
         started = time.perf_counter()
-        request_id = call_request_id(context)
         code = grpc.StatusCode.OK
         try:
-            await context.send_initial_metadata((("x-request-id", request_id),))
-            return await self._animate(request, context, request_id)
+            yield
+        except (asyncio.CancelledError, GeneratorExit):
+            code = grpc.StatusCode.CANCELLED
+            raise
         except BaseException as exc:
-            if isinstance(exc, asyncio.CancelledError):
-                code = grpc.StatusCode.CANCELLED
-                raise
             failed = failure(exc, request_id, self.metrics)
             code = failed.code
             await context.abort(failed.code, failed.message, failed.metadata(request_id))
         finally:
-            self._observe("Animate", code, started)
+            self._observe(method, code, started)
+
+    async def Animate(self, request, context: grpc.aio.ServicerContext):  # noqa: N802 - the proto's name
+        request_id = call_request_id(context)
+        async with self._rpc("Animate", context, request_id):
+            await context.send_initial_metadata((("x-request-id", request_id),))
+            return await self._animate(request, context, request_id)
 
     async def _animate(self, request, context: grpc.aio.ServicerContext, request_id: str):
         _check_message(request)
@@ -349,21 +356,10 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
     # --- StreamAnimate ---
 
     async def StreamAnimate(self, request_iterator, context: grpc.aio.ServicerContext):  # noqa: N802
-        started = time.perf_counter()
         request_id = call_request_id(context)
-        code = grpc.StatusCode.OK
-        try:
+        async with self._rpc("StreamAnimate", context, request_id):
             async for response in self.open_stream(request_iterator, context, request_id):
                 yield response
-        except BaseException as exc:
-            if isinstance(exc, (asyncio.CancelledError, GeneratorExit)):
-                code = grpc.StatusCode.CANCELLED
-                raise
-            failed = failure(exc, request_id, self.metrics)
-            code = failed.code
-            await context.abort(failed.code, failed.message, failed.metadata(request_id))
-        finally:
-            self._observe("StreamAnimate", code, started)
 
     async def open_stream(self, request_iterator, context, request_id: str,
                           max_seconds: float | None = None) -> AsyncIterator:  # fmt: skip
