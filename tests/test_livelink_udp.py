@@ -129,19 +129,36 @@ def test_the_client_streams_a_wav_into_live_link(receiver, tmp_path, capsys):
 
 def test_the_server_forwards_every_stream_to_live_link(receiver):
     """`speechmesh serve --livelink-forward HOST:PORT`: a StreamAnimate's frames reach Unreal too, paced."""
+    import threading
+
     from test_grpc_server import GOFORWARD, grpc_app, pb2_grpc
     from test_grpc_streaming import check_frames, collect, pcm, requests
 
     audio, rate = pcm(GOFORWARD[0])
     target = f"127.0.0.1:{receiver.getsockname()[1]}"
+    arrivals: list = []
+    receiver.settimeout(0.2)
+    done = threading.Event()
+
+    def listen():  # timestamps as the packets arrive, not when the test gets round to reading them
+        while not done.is_set():
+            try:
+                data, _ = receiver.recvfrom(2048)
+            except TimeoutError:
+                continue
+            arrivals.append((time.perf_counter(), PyLiveLinkFace.decode(data)[1]))
+
+    thread = threading.Thread(target=listen, daemon=True)
+    thread.start()
     with grpc_app(max_batch_wait=0.0, livelink_forward=target, livelink_subject="Avatar_7") as (_, channel):
         stream = pb2_grpc.AnimatorStub(channel).StreamAnimate(requests(audio, rate, pace=1.0), timeout=120)
         header, frames, _ = collect(stream)  # a live source: audio at the pace it is spoken
         sent = check_frames(frames, len(frames), header.fps)
-        arrivals = []
-        for _ in frames:
-            data, _ = receiver.recvfrom(2048)
-            arrivals.append((time.perf_counter(), PyLiveLinkFace.decode(data)[1]))
+        deadline = time.monotonic() + 5
+        while len(arrivals) < len(frames) and time.monotonic() < deadline:
+            time.sleep(0.05)
+    done.set()
+    thread.join(timeout=5)
     faces = [f for _, f in arrivals]
     assert {f.name for f in faces} == {"Avatar_7"} and len(faces) == len(frames)
     jaw = list(header.blendshape_names).index("jawOpen")
