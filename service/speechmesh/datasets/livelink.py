@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DatasetError
-from ..face.arkit import ARKIT_BLENDSHAPES
+from ..face.arkit import ARKIT_BLENDSHAPES, capitalised
 from .base import parse_fps
 from .manifest import manifest_path, write_manifest
 
@@ -29,11 +29,6 @@ _TIMECODE = re.compile(r"(\d{1,2}):(\d{2}):(\d{2})[:;.](\d+(?:\.\d*)?)")
 CAPTURE_RATES = (24.0, 25.0, 30.0, 48.0, 50.0, 60.0)
 DEFAULT_CAPTURE_FPS = 60.0
 DAY_S = 86400.0
-
-
-def pascal(name: str) -> str:
-    """ARKit's camelCase name as Live Link Face writes it (eyeBlinkLeft -> EyeBlinkLeft)."""
-    return name[:1].upper() + name[1:]
 
 
 def parse_timecode(text: str) -> tuple[float, float]:
@@ -62,7 +57,7 @@ def read_livelink_csv(csv_path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     header = [h.strip().lower() for h in rows[0]]
     col = {h: i for i, h in enumerate(header)}
     missing = (["Timecode"] if "timecode" not in col else []) + [
-        pascal(n) for n in ARKIT_BLENDSHAPES if n.lower() not in col
+        capitalised(n) for n in ARKIT_BLENDSHAPES if n.lower() not in col
     ]
     if missing:
         raise DatasetError(
@@ -84,7 +79,9 @@ def read_livelink_csv(csv_path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         try:
             values = [float(row[c]) for c in weight_cols]
         except ValueError:
-            bad = next(pascal(n) for n, c in zip(ARKIT_BLENDSHAPES, weight_cols, strict=True) if not _is_float(row[c]))
+            bad = next(
+                capitalised(n) for n, c in zip(ARKIT_BLENDSHAPES, weight_cols, strict=True) if not _is_float(row[c])
+            )
             raise DatasetError(f"{path} line {lineno}: {bad} is not a number.") from None
         if not all(np.isfinite(values)):
             raise DatasetError(f"{path} line {lineno} holds NaN or infinite weights.")

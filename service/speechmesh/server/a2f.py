@@ -39,7 +39,6 @@ pb2, _ = load()  # speechmesh's own messages: what the streaming engine reads an
 
 A2F_NAMES = tuple(capitalised(n) for n in ARKIT_BLENDSHAPES)
 MIN_RATE, MAX_RATE = 16000, 144000  # A2F-3D's accepted sample rates
-_LOWER = tuple(n for n in ARKIT_BLENDSHAPES if n not in UPPER_FACE_BLENDSHAPES)
 # Face parameters (FaceParameters.float_params) that speechmesh applies, and those it cannot.
 APPLIED_FACE_PARAMS = ("lowerFaceStrength", "upperFaceStrength", "lowerFaceSmoothing", "upperFaceSmoothing",
                        "skinStrength", "blinkStrength", "blinkOffset", "eyelidOpenOffset", "lipOpenOffset",
