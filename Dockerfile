@@ -20,32 +20,30 @@ RUN --mount=type=bind,target=/ctx \
          && npm run --prefix /src/clients/web build; \
        fi
 
-# --- 2. the Python environment: CPU torch, the pinned lock, the package, the ONNX export ------------------------
+# --- 2. the Python environment: the runtime lock (no torch), the package, the text model's graph ----------------
 FROM ${PYTHON_IMAGE} AS build
-ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PATH=/opt/venv/bin:$PATH
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PATH=/opt/venv/bin:$PATH SPEECHMESH_CACHE=/var/cache/speechmesh
 RUN python -m venv /opt/venv
 WORKDIR /src
-COPY requirements.lock deploy/runtime_requirements.py ./
-# The lock resolves torch with CUDA (nvidia-*, triton: ~5 GB); the image takes the same torch from the CPU index.
-RUN python runtime_requirements.py requirements.lock > runtime.txt \
-    && pip install --no-deps -r runtime.txt \
-    && pip install --no-deps --index-url https://download.pytorch.org/whl/cpu \
-         "torch==$(python runtime_requirements.py --torch requirements.lock)"
+# Exactly the serving set (deploy/runtime_requirements.py generates it from pyproject and requirements.lock):
+# ONNX Runtime runs both networks, so neither torch nor transformers is installed.
+COPY requirements-runtime.lock deploy/runtime_requirements.py ./
+RUN pip install --no-deps -r requirements-runtime.lock
 COPY pyproject.toml README.md ./
 COPY service ./service
 RUN pip install --no-deps . \
-    && pip check
+    && python runtime_requirements.py --check
 COPY --from=web /src/service/speechmesh/server/web /opt/venv/lib/python3.11/site-packages/speechmesh/server/web
 COPY proto ./proto
 # Built in, so no replica does it at startup: the gRPC stubs and Audio2Face-3D's descriptors (speechmesh/_gen, from
-# proto/) and the default model's ONNX graph beside its weights (export-onnx also checks its parity with torch); then
-# a smoke import.
+# proto/) and the text model's ONNX graph (into the cache the runtime stage keeps); the fusion model's graph ships
+# in the package beside its weights. Then a smoke import.
 RUN SPEECHMESH_PROTO_DIR=/src/proto python -m speechmesh.server.proto \
     && SPEECHMESH_PROTO_DIR=/src/proto python -m speechmesh.server.a2f_proto \
-    && speechmesh export-onnx "$(python -c 'from speechmesh.pipeline import DEFAULT_MODEL_DIR; print(DEFAULT_MODEL_DIR)')" \
+    && python -m speechmesh.text_onnx \
     && python -c "import speechmesh.server.app, speechmesh.server.grpc_server"
 
-# --- 3. the runtime: the venv, libgomp (ctranslate2, scikit-learn), a non-root user ------------------------------
+# --- 3. the runtime: the venv, libgomp (ctranslate2, ONNX Runtime), a non-root user ------------------------------
 FROM ${PYTHON_IMAGE} AS runtime
 RUN apt-get update \
     && apt-get install -y --no-install-recommends libgomp1 \
@@ -55,8 +53,9 @@ RUN groupadd --system --gid 10001 speechmesh \
          --shell /usr/sbin/nologin speechmesh \
     && install -d -o speechmesh -g speechmesh /var/cache/speechmesh
 COPY --from=build /opt/venv /opt/venv
+COPY --from=build --chown=10001:10001 /var/cache/speechmesh /var/cache/speechmesh
 # SPEECHMESH_HOST: listen on every interface (the default, 127.0.0.1, is unreachable from outside a container).
-# SPEECHMESH_CACHE, NUMBA_CACHE_DIR, XDG_CACHE_HOME, HF_HOME: the one writable place (ONNX exports of mounted model dirs, librosa's JIT).
+# SPEECHMESH_CACHE, XDG_CACHE_HOME, HF_HOME: the one writable place (it holds the text model's graph).
 # *_OFFLINE: nothing is ever fetched from a model hub at run time; the text model ships inside its wheel.
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
@@ -64,7 +63,6 @@ ENV PATH=/opt/venv/bin:$PATH \
     SPEECHMESH_PORT=8000 \
     SPEECHMESH_GRPC_PORT=50051 \
     SPEECHMESH_CACHE=/var/cache/speechmesh \
-    NUMBA_CACHE_DIR=/var/cache/speechmesh/numba \
     XDG_CACHE_HOME=/var/cache/speechmesh \
     HF_HOME=/var/cache/speechmesh/huggingface \
     HF_HUB_OFFLINE=1 \

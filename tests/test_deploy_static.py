@@ -104,7 +104,10 @@ def test_the_image_is_multi_stage_with_a_web_build_and_a_slim_runtime():
     names = [s.name for s in STAGES]
     assert names == ["web", "build", "runtime"], names
     copies_from = [i.args for i in FINAL.all("COPY") if i.args.startswith("--from=")]
-    assert copies_from == ["--from=build /opt/venv /opt/venv"], "the runtime takes only the finished venv"
+    assert copies_from == [
+        "--from=build /opt/venv /opt/venv",
+        "--from=build --chown=10001:10001 /var/cache/speechmesh /var/cache/speechmesh",
+    ], "the runtime takes only the finished venv and the cache with the text model's graph"
     web = STAGES[0].all("RUN")[0].args
     assert "npm ci" in web and "npm run" in web and "build" in web and "clients/web/package.json" in web
     build_copies = " ".join(i.args for i in STAGES[1].all("COPY"))
@@ -146,12 +149,11 @@ def test_no_add_of_urls_and_apt_lists_are_cleaned():
                 assert "rm -rf /var/lib/apt/lists/*" in run.args, f"line {run.line}: apt lists left in the layer"
 
 
-def test_torch_comes_from_the_cpu_index_and_the_lock_is_installed_exactly():
+def test_the_image_installs_the_runtime_lock_and_no_torch():
     runs = " ".join(i.args for i in STAGES[1].all("RUN"))
-    assert "--index-url https://download.pytorch.org/whl/cpu" in runs
-    assert "runtime_requirements.py requirements.lock" in runs and "--torch" in runs
-    assert "pip install --no-deps -r runtime.txt" in runs and "pip check" in runs
-    assert "export-onnx" in runs and "speechmesh.server.proto" in runs  # ONNX graph and gRPC stubs built in
+    assert "pip install --no-deps -r requirements-runtime.lock" in runs and "runtime_requirements.py --check" in runs
+    assert "torch" not in runs and "download.pytorch.org" not in runs
+    assert "speechmesh.text_onnx" in runs and "speechmesh.server.proto" in runs  # text graph and gRPC stubs built in
 
 
 def load_runtime_requirements():
@@ -161,25 +163,23 @@ def load_runtime_requirements():
     return module
 
 
-def test_the_image_requirements_drop_cuda_and_test_tools_but_nothing_the_service_needs():
+def test_the_runtime_lock_is_the_closure_of_the_runtime_dependencies_and_holds_no_training_stack():
+    """requirements-runtime.lock is what `make lock` would write now: regenerate it when pyproject or the lock moves."""
     rr = load_runtime_requirements()
     lock = (REPO / "requirements.lock").read_text()
-    kept = {rr.normalize(line.split("==")[0]) for line in rr.runtime_lines(lock)}
-    every = {rr.normalize(name) for name, _, _ in rr.parse_lock(lock)}
-    assert not {n for n in kept if n.startswith(("nvidia-", "cuda-")) or n in {"triton", "torch"}}
-    assert {"onnxruntime", "fastapi", "uvicorn", "grpcio", "pocketsphinx", "prometheus-client"} <= kept
-    assert rr.torch_version(lock) == re.search(r"^torch==([^+\s]+)", lock, re.M)[1]
-    # every dropped package: nothing kept requires it (torch's own needs come from the CPU wheel)
-    required: dict[str, str] = {}
-    for dist in importlib.metadata.distributions():
-        owner = rr.normalize(dist.metadata["Name"])
-        if owner in kept:
-            for req in dist.requires or []:
-                if "extra ==" not in req:
-                    required[rr.normalize(re.split(r"[\s;<>=!~\[(]", req, maxsplit=1)[0])] = owner
-    needed = {name: required[name] for name in every - kept - {"torch"} if name in required}
-    assert not needed, f"the image drops packages that kept ones require: {needed}"
-    assert rr.main(["--torch"]) == 2  # no lock given: usage, not a traceback
+    names = rr.closure(rr.runtime_roots(), rr.installed_requires())
+    committed = (REPO / "requirements-runtime.lock").read_text()
+    assert committed == rr.runtime_lock(lock, names), "run `python deploy/runtime_requirements.py --write`"
+    kept = {rr.normalize(name) for name, _, _ in rr.parse_lock(committed)}
+    assert not kept & {"torch", "transformers", "sentence-transformers", "librosa", "numba", "llvmlite", "triton"}
+    assert not {n for n in kept if n.startswith(("nvidia-", "cuda-"))}
+    assert {"onnxruntime", "fastapi", "uvicorn", "grpcio", "pocketsphinx", "tokenizers", "usd-core"} <= kept
+    versions = {rr.normalize(name): version for name, version, _ in rr.parse_lock(lock)}
+    assert all(versions[rr.normalize(n)] == v for n, v, _ in rr.parse_lock(committed))
+    # a stale lock is an error that says what to run, and a bare call prints the usage
+    with pytest.raises(SystemExit, match="make lock"):
+        rr.runtime_lock("numpy==1.0\n", {"numpy", "not-a-package"})
+    assert rr.main([]) == 2
 
 
 # --- .dockerignore ----------------------------------------------------------------------------------------------

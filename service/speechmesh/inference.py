@@ -1,4 +1,4 @@
-"""Run a trained model on prepared features, with torch or ONNX Runtime, one clip or a padded batch."""
+"""Run a trained model on prepared features, with ONNX Runtime (serving; no torch) or torch, one clip or a padded batch."""
 
 from __future__ import annotations
 
@@ -7,15 +7,17 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
-import torch
 
+from .errors import ModelDirError
 from .features import ClipFeatures
-from .model import JointAudioTextModel
-from .modeldir import CARD_FILE, ONNX_FILE, WEIGHTS_FILE, ModelCard, load_model_dir
-from .onnx_export import DEFAULT_PROVIDERS, OnnxRunner, export_onnx
+from .modeldir import CARD_FILE, ONNX_FILE, WEIGHTS_FILE, ModelCard, load_model_dir, read_card, require_torch
+from .onnx_export import DEFAULT_PROVIDERS, OnnxRunner
+
+if TYPE_CHECKING:
+    from .model import JointAudioTextModel
 
 Engine = Literal["onnx", "torch"]
 
@@ -45,6 +47,8 @@ def collate(items: Sequence[tuple[ClipFeatures, np.ndarray]]) -> BatchInputs:
 
 
 def run_torch(model: JointAudioTextModel, batch: BatchInputs) -> np.ndarray:
+    import torch
+
     with torch.inference_mode():
         out = model(
             torch.from_numpy(batch.mel),
@@ -68,24 +72,44 @@ def onnx_cache_path(model_dir: str | Path) -> Path:
     return root / "onnx" / f"{digest.hexdigest()[:16]}.onnx"
 
 
+def onnx_graph_path(model_dir: str | Path) -> Path:
+    """The ONNX graph of a model directory: its own ``model.onnx`` (the bundled model ships one), else the cached
+    export, made here on first use (that needs torch, so a serving install wants the graph beside the weights)."""
+    own = Path(model_dir) / ONNX_FILE
+    if own.is_file():
+        return own
+    cached = onnx_cache_path(model_dir)
+    if not cached.is_file():
+        require_torch(f"exporting {model_dir} to ONNX (or put {ONNX_FILE} there: `speechmesh export-onnx`)")
+        from .onnx_export import export_onnx
+
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cached.with_suffix(f".{os.getpid()}.tmp")
+        export_onnx(model_dir, tmp)
+        tmp.replace(cached)
+    return cached
+
+
 class Predictor:
-    """A loaded model directory; ``engine="onnx"`` (the serving default) needs ``model.onnx`` beside it."""
+    """A loaded model directory. ``engine="onnx"`` (the serving default) reads only the card and runs the ONNX graph;
+    ``engine="torch"`` loads the network (needs the training extra)."""
 
     def __init__(self, model_dir: str | Path, engine: Engine = "onnx", threads: int = 1,
                  providers: Sequence[str] | None = None) -> None:  # fmt: skip
-        self.model, self.card = load_model_dir(model_dir)
         self.engine = engine
-        self._onnx = None
+        self.model: JointAudioTextModel | None = None
+        self._onnx: OnnxRunner | None = None
         if engine == "onnx":
-            onnx_path = Path(model_dir) / ONNX_FILE
-            if not onnx_path.is_file():
-                onnx_path = onnx_cache_path(model_dir)
-                if not onnx_path.is_file():
-                    onnx_path.parent.mkdir(parents=True, exist_ok=True)
-                    tmp = onnx_path.with_suffix(f".{os.getpid()}.tmp")
-                    export_onnx(model_dir, tmp)
-                    tmp.replace(onnx_path)
-            self._onnx = OnnxRunner(onnx_path, threads=threads, providers=providers or DEFAULT_PROVIDERS)
+            self.card = read_card(model_dir)
+            if not (Path(model_dir) / WEIGHTS_FILE).is_file():
+                raise ModelDirError(
+                    f"{Path(model_dir) / WEIGHTS_FILE} is missing; train a model or point at a model directory."
+                )
+            self._onnx = OnnxRunner(
+                onnx_graph_path(model_dir), threads=threads, providers=providers or DEFAULT_PROVIDERS
+            )
+        else:
+            self.model, self.card = load_model_dir(model_dir)
 
     @property
     def model_card(self) -> ModelCard:
@@ -94,6 +118,7 @@ class Predictor:
     def run_batch(self, batch: BatchInputs) -> np.ndarray:
         if self._onnx is not None:
             return self._onnx(batch.mel, batch.text, batch.style, batch.lengths, batch.text_present)
+        assert self.model is not None  # engine="torch"
         return run_torch(self.model, batch)
 
     def predict_many(self, items: Sequence[tuple[ClipFeatures, np.ndarray]]) -> list[np.ndarray]:

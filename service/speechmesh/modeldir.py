@@ -1,7 +1,8 @@
 """A model directory: ``model.safetensors`` (weights), ``model.json`` (the card), optionally ``model.onnx``.
 
 The card says everything a server needs to use the weights without the training code: architecture, frame
-rate, output space and basis names, the template the outputs belong to, style names and the text model.
+rate, output space and basis names, the template the outputs belong to, style names and the text model. Reading a
+card needs no torch (a server runs the ONNX graph); loading or saving the weights as a network does.
 """
 
 from __future__ import annotations
@@ -9,12 +10,13 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
-
-from safetensors.torch import load_file, save_file
+from typing import TYPE_CHECKING, Any
 
 from .errors import ModelDirError
-from .model import TRAINING_ONLY_KEYS, JointAudioTextModel, ModelConfig
+from .model_config import TRAINING_ONLY_KEYS, ModelConfig
+
+if TYPE_CHECKING:
+    from .model import JointAudioTextModel
 
 CARD_FORMAT = "speechmesh-model/1"
 WEIGHTS_FILE = "model.safetensors"
@@ -57,7 +59,20 @@ class ModelCard:
         return cls(**d)
 
 
+def require_torch(what: str) -> None:
+    """Raise a ModelDirError that says how to get torch, for the jobs that need the network itself."""
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise ModelDirError(
+            f"{what} needs PyTorch, which the serving install leaves out; install the training extra "
+            "(pip install 'speechmesh[train]'; `make test` does)."
+        ) from None
+
+
 def save_model_dir(path: str | Path, model: JointAudioTextModel, card: ModelCard) -> Path:
+    from safetensors.torch import save_file
+
     out = Path(path)
     out.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
@@ -81,7 +96,12 @@ def read_card(path: str | Path) -> ModelCard:
 
 
 def load_model_dir(path: str | Path) -> tuple[JointAudioTextModel, ModelCard]:
-    """Load weights and card; the model comes back in eval mode on CPU."""
+    """Load weights and card; the model comes back in eval mode on CPU (needs torch: ``speechmesh[train]``)."""
+    require_torch(f"loading the weights of {path} as a network")
+    from safetensors.torch import load_file
+
+    from .model import JointAudioTextModel
+
     card = read_card(path)
     weights = Path(path) / WEIGHTS_FILE
     if not weights.is_file():

@@ -1,23 +1,32 @@
-"""Export a model directory to ONNX (dynamic batch and time axes) and run it with ONNX Runtime."""
+"""Export a model directory to ONNX (dynamic batch and time axes) and run it with ONNX Runtime.
+
+Running needs only onnxruntime; exporting needs torch (the training extra), imported when an export is asked for.
+"""
 
 from __future__ import annotations
 
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from .errors import ModelDirError
-from .model import JointAudioTextModel
 from .modeldir import ONNX_FILE, load_model_dir
+
+if TYPE_CHECKING:
+    import torch
+
+    from .model import JointAudioTextModel
 
 INPUT_NAMES = ["mel", "text", "style", "lengths", "text_present"]
 OUTPUT_NAMES = ["output"]
 
 
 def example_inputs(model: JointAudioTextModel, batch: int = 2, frames: int = 50) -> tuple[torch.Tensor, ...]:
+    import torch
+
     cfg = model.cfg
     return (
         torch.zeros(batch, frames, cfg.n_mels),
@@ -30,6 +39,8 @@ def example_inputs(model: JointAudioTextModel, batch: int = 2, frames: int = 50)
 
 def export_onnx(model_dir: str | Path, out: str | Path | None = None) -> Path:
     """Write ``model.onnx`` beside the weights (or to ``out``) and return its path."""
+    import torch
+
     model, _ = load_model_dir(model_dir)
     path = Path(out) if out else Path(model_dir) / ONNX_FILE
     dynamic = {

@@ -25,7 +25,8 @@ from .datasets import Dataset, Example, load_datasets, load_target
 from .errors import DatasetError
 from .features import ClipFeatures, cache_key, extract_features, load_features, save_features
 from .inference import BatchInputs, collate
-from .model import JointAudioTextModel, ModelConfig, count_parameters
+from .model import JointAudioTextModel, count_parameters
+from .model_config import ModelConfig
 from .modeldir import ModelCard, read_card, save_model_dir, write_card
 from .styles import style_vector
 from .text_features import PHONES, text_model_info

@@ -1,0 +1,51 @@
+"""The serving runtime runs without the training stack: nothing on its path imports torch, transformers or librosa.
+
+Each check runs in a fresh interpreter (this test process has long since imported torch), does real work through
+the serving code, and lists the heavy modules that got imported. The dev environment has them all installed, so
+an import that crept back in shows up here.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from shared_data import SPEECH
+
+REPO = Path(__file__).resolve().parent.parent
+HEAVY = ("torch", "transformers", "librosa", "numba", "sentence_transformers")
+CLIP = SPEECH / "cmusphinx_goforward.wav"
+
+
+def heavy_modules_after(code: str, tmp_path: Path) -> list[str]:
+    """Run ``code`` in a new interpreter; return the HEAVY modules it imported."""
+    probe = f"{code}\nimport json, sys\nprint(json.dumps(sorted(m for m in {HEAVY!r} if m in sys.modules)))\n"
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=tmp_path, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_animating_with_a_transcript_through_the_cli_needs_no_torch(tmp_path):
+    out = tmp_path / "out.json"
+    code = (
+        "from speechmesh.cli import main\n"
+        f"assert main(['animate', {str(CLIP)!r}, '--text', 'go forward ten meters', '-o', {str(out)!r}]) == 0\n"
+    )
+    assert heavy_modules_after(code, tmp_path) == []
+    frames = json.loads(out.read_text())
+    assert frames["fps"] == 25 and frames["frame_count"] > 50 and len(frames["weights"]) == frames["frame_count"]
+
+
+def test_the_servers_and_streaming_import_without_torch(tmp_path):
+    code = (
+        "import speechmesh.server.app, speechmesh.server.grpc_server, speechmesh.server.a2f, speechmesh.streaming\n"
+        "from speechmesh.pipeline import Pipeline\n"
+        "p = Pipeline()\n"
+        "p.predictor\n"  # the bundled model's card and its ONNX graph, loaded as the servers load it
+        "from speechmesh.text_features import word_embeddings\n"
+        "vectors = word_embeddings(['hello', 'world'])\n"
+        "assert len(vectors) == 2\n"
+    )
+    assert heavy_modules_after(code, tmp_path) == []
