@@ -8,9 +8,13 @@ an import that crept back in shows up here.
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
+import pytest
 
 from shared_data import SPEECH
 
@@ -49,3 +53,47 @@ def test_the_servers_and_streaming_import_without_torch(tmp_path):
         "assert len(vectors) == 2\n"
     )
     assert heavy_modules_after(code, tmp_path) == []
+
+
+BUNDLED = REPO / "service" / "speechmesh" / "models" / "default"
+
+
+def fixed_batch(cfg):
+    """The fixed input of tests/data/default_model_forward.npz (see test_model.py)."""
+    from speechmesh.inference import BatchInputs
+
+    rng = np.random.default_rng(0)
+    lengths = np.array([40, 25], np.int64)
+    mel = (rng.standard_normal((2, 40, cfg.n_mels)) * 20 - 40).astype(np.float32)
+    text = rng.standard_normal((2, 40, cfg.text_dim)).astype(np.float32)
+    style = np.full((2, cfg.n_styles), 1.0 / cfg.n_styles, np.float32)
+    style[1] = 0
+    style[1, 2] = 1
+    return BatchInputs(mel, text, style, lengths, np.array([1.0, 0.0], np.float32))
+
+
+def test_the_shipped_graph_is_the_bundled_weights():
+    """The package's model.onnx (what a torch-free server runs) gives the saved torch forward of the weights."""
+    from speechmesh.inference import Predictor
+
+    assert (BUNDLED / "model.onnx").is_file()
+    predictor = Predictor(BUNDLED)
+    out = predictor.run_batch(fixed_batch(predictor.card.config))
+    ref = np.load(REPO / "tests" / "data" / "default_model_forward.npz")["output"]
+    np.testing.assert_allclose(out, ref, atol=1e-5)
+
+
+def test_a_graph_exported_from_other_weights_is_refused(tmp_path):
+    import onnx
+
+    from speechmesh.errors import ModelDirError
+    from speechmesh.inference import Predictor
+    from speechmesh.onnx_export import WEIGHTS_DIGEST_KEY
+
+    model_dir = tmp_path / "model"
+    shutil.copytree(BUNDLED, model_dir)
+    graph = onnx.load(str(model_dir / "model.onnx"))
+    onnx.helper.set_model_props(graph, {WEIGHTS_DIGEST_KEY: "0" * 64})  # as if the weights were retrained since
+    onnx.save(graph, str(model_dir / "model.onnx"))
+    with pytest.raises(ModelDirError, match="exported from other weights.*export-onnx"):
+        Predictor(model_dir)

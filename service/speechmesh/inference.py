@@ -14,7 +14,7 @@ import numpy as np
 from .errors import ModelDirError
 from .features import ClipFeatures
 from .modeldir import CARD_FILE, ONNX_FILE, WEIGHTS_FILE, ModelCard, load_model_dir, read_card, require_torch
-from .onnx_export import DEFAULT_PROVIDERS, OnnxRunner
+from .onnx_export import DEFAULT_PROVIDERS, WEIGHTS_DIGEST_KEY, OnnxRunner, weights_digest
 
 if TYPE_CHECKING:
     from .model import JointAudioTextModel
@@ -105,9 +105,14 @@ class Predictor:
                 raise ModelDirError(
                     f"{Path(model_dir) / WEIGHTS_FILE} is missing; train a model or point at a model directory."
                 )
-            self._onnx = OnnxRunner(
-                onnx_graph_path(model_dir), threads=threads, providers=providers or DEFAULT_PROVIDERS
-            )
+            graph = onnx_graph_path(model_dir)
+            self._onnx = OnnxRunner(graph, threads=threads, providers=providers or DEFAULT_PROVIDERS)
+            stamped = self._onnx.metadata.get(WEIGHTS_DIGEST_KEY)
+            if stamped is not None and stamped != weights_digest(model_dir):
+                raise ModelDirError(
+                    f"{graph} was exported from other weights than {Path(model_dir) / WEIGHTS_FILE}; export it again "
+                    "(speechmesh export-onnx MODEL_DIR, with the training extra) or remove it."
+                )
         else:
             self.model, self.card = load_model_dir(model_dir)
 

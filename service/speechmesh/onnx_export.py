@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .errors import ModelDirError
-from .modeldir import ONNX_FILE, load_model_dir
+from .modeldir import ONNX_FILE, WEIGHTS_FILE, load_model_dir
 
 if TYPE_CHECKING:
     import torch
@@ -64,6 +64,7 @@ def export_onnx(model_dir: str | Path, out: str | Path | None = None) -> Path:
             opset_version=17,
             dynamo=False,
         )
+    stamp_weights_digest(path, model_dir)
     return path
 
 
@@ -88,6 +89,7 @@ class OnnxRunner:
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
         self.session = ort.InferenceSession(str(path), opts, providers=list(providers))
+        self.metadata: dict[str, str] = dict(self.session.get_modelmeta().custom_metadata_map)
         # Ablations drop an input the graph never reads (audio-only has no text), so feed only what it takes.
         self.inputs = {i.name for i in self.session.get_inputs()}
 
@@ -107,3 +109,21 @@ class OnnxRunner:
             "text_present": text_present.astype(np.float32),
         }
         return self.session.run(OUTPUT_NAMES, {k: v for k, v in feeds.items() if k in self.inputs})[0]
+
+
+WEIGHTS_DIGEST_KEY = "speechmesh_weights_sha256"  # the graph's metadata: which weights it was exported from
+
+
+def weights_digest(model_dir: str | Path) -> str:
+    import hashlib
+
+    return hashlib.sha256((Path(model_dir) / WEIGHTS_FILE).read_bytes()).hexdigest()
+
+
+def stamp_weights_digest(graph: str | Path, model_dir: str | Path) -> None:
+    """Record in the graph which weights it came from, so a server can refuse a graph left behind by a retrain."""
+    import onnx
+
+    proto = onnx.load(str(graph))
+    onnx.helper.set_model_props(proto, {WEIGHTS_DIGEST_KEY: weights_digest(model_dir)})
+    onnx.save(proto, str(graph))
