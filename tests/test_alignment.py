@@ -231,11 +231,79 @@ def test_phones_for_words_with_the_aligners_own_times_reproduces_its_phones(audi
     row = next(r for r in CLIPS if r["file"] == "cmusphinx_goforward.wav")
     audio = audio_by_file[row["file"]]
     aligned = align(audio, row["transcript"])
-    phones = phones_for_words(audio, aligned.words)
+    # Aligned all at once over the whole clip (group_words=0), the words get exactly the aligner's phones.
+    phones = phones_for_words(audio, aligned.words, group_words=0)
     assert len(phones) == len(aligned.phones)
     for got, want in zip(phones, aligned.phones, strict=True):
         assert got.phone == want.phone and got.word_index == want.word_index
         assert abs(got.start - want.start) <= 1e-3 and abs(got.end - want.end) <= 1e-3
+
+
+def _boundary_differences(got: list, want: list) -> tuple[np.ndarray, float]:
+    """Start and end differences (s) of the phones of the words that got the same phones in both; and the share
+    of words that did (a word may take another pronunciation variant: "to" as T UW or T AH)."""
+    words = sorted({p.word_index for p in want})
+    same = [
+        k for k in words if [p.phone for p in got if p.word_index == k] == [p.phone for p in want if p.word_index == k]
+    ]
+    pairs = [
+        (g, w)
+        for k in same
+        for g, w in zip([p for p in got if p.word_index == k], [p for p in want if p.word_index == k], strict=True)
+    ]
+    return np.abs([[g.start - w.start, g.end - w.end] for g, w in pairs]).ravel(), len(same) / len(words)
+
+
+@pytest.mark.parametrize("file", ["librivox_sense_sensibility_0870.wav", "librivox_sense_sensibility_0920.wav"])
+def test_phones_for_words_in_groups_keep_the_whole_clip_boundaries(file, audio_by_file):
+    """Words aligned a group at a time, each over its own span, get the phones of the whole-clip alignment
+    (the one ``align`` gives for the transcript), their boundaries within a frame or two."""
+    from speechmesh import alignment
+
+    row = next(r for r in CLIPS if r["file"] == file)
+    audio = audio_by_file[file]
+    aligned = align(audio, row["transcript"])
+    assert len(aligned.words) > alignment.CALLER_GROUP_WORDS  # more than one group
+    diff, same = _boundary_differences(phones_for_words(audio, aligned.words), aligned.phones)
+    assert same >= 0.8
+    assert np.percentile(diff, 95) <= 0.0201 and np.median(diff) <= 0.0051, sorted(diff)[-5:]
+
+
+def test_phones_for_words_tile_each_callers_word_in_order(audio_by_file):
+    row = next(r for r in CLIPS if r["file"] == "librivox_sense_sensibility_0870.wav")
+    audio = audio_by_file[row["file"]]
+    # The caller's own times (here: the aligner's, shifted 30 ms later and rounded to 1 ms), a word the
+    # dictionary lacks in place of "dashwood", and punctuation the caller left in.
+    words = [
+        Word("dashwud" if w.word == "dashwood" else w.word + ("," if k == 3 else ""), round(w.start + 0.03, 3),
+             round(w.end + 0.03, 3))
+        for k, w in enumerate(align(audio, row["transcript"]).words)
+    ]  # fmt: skip
+    phones = phones_for_words(audio, words)
+    assert [p.word_index for p in phones] == sorted(p.word_index for p in phones)  # in word order
+    for k, w in enumerate(words):
+        mine = [p for p in phones if p.word_index == k]
+        assert mine, f"{w.word!r} has no phones"
+        assert mine[0].start == pytest.approx(w.start, abs=1e-6) and mine[-1].end == pytest.approx(w.end, abs=1e-6)
+        assert all(p.start < p.end for p in mine) and all(a.end == pytest.approx(b.start) for a, b in pairwise(mine))
+        assert {p.phone for p in mine} <= ARPABET
+    dashwud = [p.phone for p in phones if words[p.word_index].word == "dashwud"]
+    assert dashwud[:2] == ["D", "AE"] and dashwud[-1] == "D"
+
+
+def test_a_guessed_word_aligns_the_same_with_one_word_search_as_with_two(audio_by_file, monkeypatch):
+    """With a guessed word the grammar that may skip it is the alignment's word search too: reusing it gives
+    the phones that searching again gives."""
+    from speechmesh import alignment
+
+    row = next(r for r in CLIPS if "dashwood" in r["transcript"])
+    audio, text = audio_by_file[row["file"]], row["transcript"].replace("dashwood", "dashwud")
+    once = align(audio, text)
+    monkeypatch.setattr(alignment, "REUSE_WORD_SEARCH", False)
+    twice = align(audio, text)
+    assert once.ok and once.guessed == ["dashwud"] and once.words == twice.words
+    diff, same = _boundary_differences(once.phones, twice.phones)
+    assert same >= 0.9 and np.percentile(diff, 95) <= 0.0101
 
 
 def test_phones_for_words_falls_back_to_dictionary_phones_when_alignment_fails():

@@ -48,6 +48,18 @@ _FAST = {"topn": 2}
 # The second try, when the first lost the path (some noisy audio, slightly loose transcripts): wide beams and
 # every Gaussian pocketsphinx scores by default.
 _WIDE_BEAMS = {"beam": 1e-80, "wbeam": 1e-60, "pbeam": 1e-80}
+# Caller word timestamps are aligned this many words at a time, each group over just its own span of the audio
+# rather than the whole clip: pocketsphinx's phone/state pass keeps every phone it has entered active to the end,
+# so its cost grows faster than the length aligned at once. Groups of 16 keep the phone boundaries inside words
+# within about 10 ms of whole-clip alignment at the 95th percentile and save a quarter of the CPU on a 25 s clip
+# (less on short ones); groups of 8 save a little more but move boundaries twice as far, as each group's cepstral
+# mean comes from less audio (benchmarks/alignment_cost.py). No margin around a group: a neighbour's sounds in it
+# would be taken into the group's first or last word.
+CALLER_GROUP_WORDS = 16
+# A transcript with guessed words is first searched with a grammar that may skip them (``spoken_subset``); that
+# search is the word-level pass of the alignment too, so the aligner goes straight on to the phone pass. False
+# searches again, as before (benchmarks/alignment_cost.py compares the two).
+REUSE_WORD_SEARCH = True
 # Prior probability that a word with a guessed pronunciation is not in the audio (see _Decoders.spoken_subset).
 _SKIP_PROB = 0.5
 # A decoder's dictionary grows with guessed words; start a fresh one past this many so memory stays bounded.
@@ -86,30 +98,47 @@ def align(audio: Audio, transcript: str) -> Alignment:
     return result
 
 
-def phones_for_words(audio: Audio, words: list[Word]) -> list[Phone]:
+def phones_for_words(audio: Audio, words: list[Word], *, group_words: int | None = None) -> list[Phone]:
     """Phones inside caller-supplied word timings; ``Phone.word_index`` indexes ``words``.
 
-    The caller's times are kept as given. The words' text is force-aligned to the whole audio (so features see
-    full context), and each word's phones are mapped from our aligned span of that word onto the caller's span,
-    keeping their relative durations. Where that alignment fails, a word's dictionary (or guessed) phones
-    share its span in proportion to typical phone durations. Words with no pronunciation get no phones.
+    The caller's times are kept as given. The words are aligned a few at a time (``group_words``, default
+    ``CALLER_GROUP_WORDS``; 0 aligns them all over the whole audio, as this did before), each group over its own
+    span of the audio, and each word's phones are mapped from our aligned span of that word
+    onto the caller's span, keeping their relative durations. Where a group's alignment fails, a word's
+    dictionary (or guessed) phones share its span in proportion to typical phone durations. Words with no
+    pronunciation get no phones.
     """
+    group_words = CALLER_GROUP_WORDS if group_words is None else group_words
     per_word = [normalise_transcript(w.word) for w in words]
-    tokens = [t for toks in per_word for t in toks]
-    owner = [i for i, toks in enumerate(per_word) for _ in toks]
-    aligned_by_token: dict[int, tuple[Word, list[Phone]]] = {}
-    if tokens:
+    samples, n_frames = _pcm16(audio)
+    aligned: dict[int, list[tuple[Word, list[Phone]]]] = {}  # caller word -> (aligned word, its phones) per token
+    for first, last in _groups(words, group_words):
+        # The audio before the first word and after the last goes with the first and last groups, as it does
+        # when the whole clip is aligned (the cepstral mean sees the same silence).
+        start = 0.0 if first == 0 else words[first].start
+        end = np.inf if last == len(words) - 1 else words[last].end
+        a, b = _span_frames(start, end, n_frames)
+        tokens = [t for i in range(first, last + 1) for t in per_word[i]]
+        owner = [i for i in range(first, last + 1) for _ in per_word[i]]
+        if not tokens:
+            continue
+        hop = int(SAMPLE_RATE * FRAME_S)
         try:
-            result, token_index = _align_tokens(audio, tokens)
+            result, token_index = _align_pcm(samples[a * hop : b * hop if b < n_frames else None], b - a, tokens)
         except InvalidTextError:
-            result, token_index = Alignment(ok=False), []
-        if result.ok:
-            for k, (w, ti) in enumerate(zip(result.words, token_index, strict=True)):
-                aligned_by_token[ti] = (w, [p for p in result.phones if p.word_index == k])
+            continue
+        if not result.ok:
+            continue
+        shift = a * FRAME_S
+        for k, (w, ti) in enumerate(zip(result.words, token_index, strict=True)):
+            ps = [
+                Phone(p.phone, p.start + shift, p.end + shift, p.word_index) for p in result.phones if p.word_index == k
+            ]
+            aligned.setdefault(owner[ti], []).append((Word(w.word, w.start + shift, w.end + shift), ps))
     dec = _decoders()
     phones: list[Phone] = []
     for i, word in enumerate(words):
-        mine = [aligned_by_token[t] for t, o in enumerate(owner) if o == i and t in aligned_by_token]
+        mine = aligned.get(i, [])
         if mine and len(mine) == len(per_word[i]):
             phones.extend(_rescale(mine, word, i))
         else:
@@ -118,11 +147,33 @@ def phones_for_words(audio: Audio, words: list[Word]) -> list[Phone]:
     return phones
 
 
+def _groups(words: list[Word], size: int) -> list[tuple[int, int]]:
+    """(first, last) word indices of consecutive groups of at most ``size`` words; one group when ``size`` <= 0."""
+    if not words:
+        return []
+    step = size if size > 0 else len(words)
+    return [(i, min(i + step, len(words)) - 1) for i in range(0, len(words), step)]
+
+
+def _span_frames(start: float, end: float, n_frames: int) -> tuple[int, int]:
+    """The frames that cover [start, end], inside the audio."""
+    a = max(0, int(np.floor(start / FRAME_S + 1e-6)))
+    b = n_frames if end == np.inf else min(n_frames, int(np.ceil(end / FRAME_S - 1e-6)))
+    return a, max(a, b)
+
+
 # ---------------------------------------------------------------- alignment proper
 
 
 def _align_tokens(audio: Audio, tokens: list[str]) -> tuple[Alignment, list[int]]:
     """Align normalised tokens; also return, for each aligned word, the index of its token."""
+    samples, n_frames = _pcm16(audio)
+    return _align_pcm(samples, n_frames, tokens)
+
+
+def _align_pcm(samples: np.ndarray, n_frames: int, tokens: list[str]) -> tuple[Alignment, list[int]]:
+    """``_align_tokens`` on 16 kHz int16 samples (from ``_pcm16``) of ``n_frames`` frames."""
+    duration = len(samples) / SAMPLE_RATE
     if not tokens:
         return Alignment(ok=False, message="the transcript has no words that can be spoken"), []
     dec = _decoders()
@@ -142,21 +193,22 @@ def _align_tokens(audio: Audio, tokens: list[str]) -> tuple[Alignment, list[int]
     if not kept:
         return Alignment(ok=False, unaligned=unaligned, message="; ".join(notes)), []
 
-    samples, n_frames = _pcm16(audio)
     if n_frames == 0 or not samples.any():
         return _failed("the audio is silent", unaligned, notes), []
     pcm = samples.tobytes()
     needed = MIN_FRAMES_PER_PHONE * sum(len(dec.pronunciation(tokens[i]) or ()) for i in kept)
     if needed > n_frames:
         return _failed(
-            f"the audio ({audio.duration:.2f} s) is too short to hold the {len(kept)} transcript words "
+            f"the audio ({duration:.2f} s) is too short to hold the {len(kept)} transcript words "
             f"(they need at least {needed * FRAME_S:.2f} s)",
             unaligned,
             notes,
         ), []
     optional = {k for k, i in enumerate(kept) if tokens[i] in guessed}
+    searched = False  # whether the decoder's last search is the word-level alignment of tokens[kept]
     if optional:
         spoken = dec.spoken_subset(pcm, [tokens[i] for i in kept], optional)
+        searched = spoken is not None and REUSE_WORD_SEARCH
         if spoken is not None and len(spoken) < len(kept):
             passed = [tokens[kept[k]] for k in range(len(kept)) if k not in set(spoken)]
             kept = [kept[k] for k in spoken]
@@ -165,7 +217,7 @@ def _align_tokens(audio: Audio, tokens: list[str]) -> tuple[Alignment, list[int]
             notes = _notes(missing, passed, guessed)
         if not kept:
             return _failed("no transcript word was found in the audio", unaligned, notes), []
-    entries = dec.force_align(pcm, [tokens[i] for i in kept], n_frames)
+    entries = dec.force_align(pcm, [tokens[i] for i in kept], n_frames, searched=searched)
     if entries is None:
         return _failed("the transcript does not match the audio (no alignment path)", unaligned, notes), []
     # pocketsphinx scores each frame relative to its best-matching senone, so a path's raw score is already close
@@ -181,7 +233,7 @@ def _align_tokens(audio: Audio, tokens: list[str]) -> tuple[Alignment, list[int]
             notes,
         ), []
 
-    words, phones = _to_words_and_phones(entries.words, [tokens[i] for i in kept], audio.duration)
+    words, phones = _to_words_and_phones(entries.words, [tokens[i] for i in kept], duration)
     if len(words) != len(kept):
         return _failed("the aligner returned a different number of words than it was given", unaligned, notes), []
     return Alignment(words, phones, unaligned, True, "; ".join(notes), guessed, fit), kept
@@ -407,19 +459,28 @@ class _Decoders:
                 k += 1
         return kept if k == len(found) else None
 
-    def force_align(self, pcm: bytes, tokens: list[str], n_frames: int) -> _Entries | None:
-        """The default beams first, then (if they lost the path) wide ones."""
-        found = self._force_align_with(self.aligner, pcm, tokens, n_frames)
+    def force_align(self, pcm: bytes, tokens: list[str], n_frames: int, *, searched: bool = False) -> _Entries | None:
+        """The default beams first, then (if they lost the path) wide ones.
+
+        ``searched``: the aligner's last search (``spoken_subset``) already found ``tokens`` in this audio, so its
+        word-level result is used as is instead of searching again.
+        """
+        found = None
+        if searched:
+            found = self._force_align_with(self.aligner, pcm, tokens, n_frames, searched=True)
+        if found is None:
+            found = self._force_align_with(self.aligner, pcm, tokens, n_frames)
         return found if found is not None else self._force_align_with(self._wide_aligner(), pcm, tokens, n_frames)
 
-    def _force_align_with(self, dec, pcm: bytes, tokens: list[str], n_frames: int) -> _Entries | None:
-        """Two passes: the word-level search, then the phone/state alignment within it."""
+    def _force_align_with(self, dec, pcm: bytes, tokens: list[str], n_frames: int, searched: bool = False):
+        """Two passes: the word-level search (unless ``searched``), then the phone/state alignment within it."""
         try:
-            dec.set_align_text(" ".join(tokens))
-            dec.reinit_feat()
-            dec.start_utt()
-            dec.process_raw(pcm, full_utt=True)
-            dec.end_utt()
+            if not searched:
+                dec.set_align_text(" ".join(tokens))
+                dec.reinit_feat()
+                dec.start_utt()
+                dec.process_raw(pcm, full_utt=True)
+                dec.end_utt()
             if dec.hyp() is None:
                 return None
             frame_scores, word_frames = _frame_scores(dec.seg(), n_frames, self.logmath)
