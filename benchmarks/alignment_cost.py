@@ -168,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         "with_guessed_words": {"clips": with_guesses, "audio_seconds": round(seconds["guessed"], 1),
                                "cpu_ms_per_audio_s": {k: round(v / max(seconds["guessed"], 1e-9) * 1000, 2)
                                                       for k, v in guessed_cpu.items()}},
-        "caller_group_words": A.CALLER_GROUP_WORDS, "long_clip": long,
+        "caller_group_words": A.CALLER_GROUP_WORDS, "caller_group_sizes": GROUPS, "long_clip": long,
         "boundaries_ms": {k: stats(v) for k, v in diffs.items()},
         "words_same_phones": {k: v[0] for k, v in words_same.items()},
         "words_other_variant": {k: v[1] for k, v in words_same.items()},
@@ -218,7 +218,15 @@ def render(r: dict) -> str:
         lines.append(f"| {lc['audio_seconds']} s clip, caller word timestamps, groups of {size} | "
                      f"{lc['cpu_ms_per_audio_s']['caller_old']} | {lc['cpu_ms_per_audio_s'][n]} | "
                      f"{bounds(lc['boundaries_ms'][n])} | |")  # fmt: skip
-    lines.append("")
+    lines += [
+        "",
+        "Where the time goes: pocketsphinx scores the Gaussians of every phone its search holds active, frame by "
+        "frame, and that is most of each decode whatever the grammar; the phone/state pass keeps every phone it has "
+        "entered active to the end of the audio, so aligning a long clip at once costs more per second than aligning "
+        "it in groups. Each decode needs the word-level search before it (pocketsphinx builds the phone pass from "
+        "its result), so a transcript still takes two.",
+        "",
+    ]
     return "\n".join(lines)
 
 
