@@ -8,7 +8,11 @@ English letter-to-sound rules; only words with no Latin letters at all are left 
 
 A word with a guessed pronunciation may not have been spoken at all, so a first pass with a grammar that may
 skip such words decides which of them are in the audio; the others are left out and reported in
-``unaligned`` rather than forced in, where they would pull their neighbours' times off.
+``unaligned`` rather than forced in, where they would pull their neighbours' times off. That pass is the word
+pass of the alignment too (``REUSE_WORD_SEARCH``).
+
+Caller word timestamps (``phones_for_words``) are aligned ``CALLER_GROUP_WORDS`` words at a time, each group over
+its own span, and the phones fitted into the caller's words, whose times are kept.
 
 A forced aligner always finds *some* path, so the result is checked: the per-frame acoustic score of the
 alignment is compared with that of an unconstrained phone loop over the same audio (a goodness-of-
@@ -472,7 +476,9 @@ class _Decoders:
             found = self._force_align_with(self.aligner, pcm, tokens, n_frames)
         return found if found is not None else self._force_align_with(self._wide_aligner(), pcm, tokens, n_frames)
 
-    def _force_align_with(self, dec, pcm: bytes, tokens: list[str], n_frames: int, searched: bool = False):
+    def _force_align_with(
+        self, dec, pcm: bytes, tokens: list[str], n_frames: int, searched: bool = False
+    ) -> _Entries | None:
         """Two passes: the word-level search (unless ``searched``), then the phone/state alignment within it."""
         try:
             if not searched:
