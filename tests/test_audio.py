@@ -24,7 +24,9 @@ from speechmesh.audio import (
     frame_count,
     loudness_envelope,
     loudness_gain,
+    mel_basis,
     mel_features,
+    resample_16k,
 )
 from speechmesh.errors import AudioTooLongError, AudioTooShortError, InvalidAudioError
 
@@ -311,6 +313,61 @@ def test_sine_energy_is_in_its_mel_band(freq):
     assert abs(int(np.argmax(features)) - band) <= 1
     far = np.abs(np.arange(N_MELS) - band) > 20
     assert features[band] - features[far].max() > 40.0
+
+
+def librosa_mel_features(audio: Audio, fps: float) -> np.ndarray:
+    """mel_features as it was computed with librosa before the numpy front end: the reference the models know."""
+    from speechmesh.audio import DB_AMIN, FINE_HOP, FINE_WIN, N_FFT, pool_fine_frames
+
+    x = audio.samples * np.float32(loudness_gain(audio.samples))
+    duration = audio.duration
+    if len(x) < N_FFT:
+        x = np.pad(x, (0, N_FFT - len(x)))
+    spec = np.abs(librosa.stft(x, n_fft=N_FFT, hop_length=FINE_HOP, win_length=FINE_WIN, window="hann", center=True))
+    basis = librosa.filters.mel(sr=SAMPLE_RATE, n_fft=N_FFT, n_mels=N_MELS, fmin=0.0, fmax=SAMPLE_RATE / 2)
+    fine = (basis.astype(np.float64) @ (spec.astype(np.float64) ** 2)).T
+    pooled = pool_fine_frames(fine, duration, fps)
+    return librosa.power_to_db(pooled, ref=1.0, amin=DB_AMIN, top_db=None).astype(np.float32)
+
+
+def _reference_clips() -> list[tuple[str, Audio]]:
+    rng = np.random.default_rng(7)
+    clips = [(path.name, decode_audio(path)) for path in sorted(SPEECH.glob("*.wav"))]
+    assert len(clips) >= 8, f"the real clips are missing from {SPEECH}"
+    for name, n, scale in [("noise", 16000, 0.3), ("loud noise", 8000, 1.0), ("quiet noise", 24000, 1e-4),
+                           ("short", 1601, 0.5), ("under one fft", 900, 0.5), ("odd length", 16001, 0.1)]:  # fmt: skip
+        clips.append((name, Audio((rng.standard_normal(n) * scale).astype(np.float32))))
+    clips.append(("silence", Audio(np.zeros(16000, np.float32))))
+    clips.append(("tone", audio_from_array(tone(440.0, 1.3, 16000), 16000)))
+    return clips
+
+
+@pytest.mark.parametrize("fps", [25.0, 30.0, 60.0])
+def test_numpy_mel_matches_librosa_on_real_speech_noise_silence_and_short_clips(fps):
+    """The numpy STFT, filterbank and dB give what librosa gave (the features the bundled models learnt from)."""
+    for name, audio in _reference_clips():
+        ours, ref = mel_features(audio, fps), librosa_mel_features(audio, fps)
+        assert ours.shape == ref.shape, name
+        assert np.abs(ours - ref).max() <= 1e-4, (name, float(np.abs(ours - ref).max()))
+
+
+def test_mel_basis_matches_librosa_slaney_filterbank():
+    for n_mels in (1, 40, 80, N_MELS):
+        ref = librosa.filters.mel(sr=SAMPLE_RATE, n_fft=1024, n_mels=n_mels, fmin=0.0, fmax=SAMPLE_RATE / 2)
+        np.testing.assert_allclose(mel_basis(n_mels), ref, rtol=1e-6, atol=1e-9)
+        assert mel_basis(n_mels).shape == (n_mels, 513)
+
+
+@pytest.mark.parametrize("rate", [8000, 11025, 22050, 44100, 48000, 96000, 16001, 7999])
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_resampling_is_bit_equal_to_librosa_soxr_hq(rate, dtype):
+    rng = np.random.default_rng(rate)
+    for n in (100, 4410, rate + 7):
+        x = rng.standard_normal(n).astype(dtype)
+        ours = resample_16k(x, rate)
+        ref = librosa.resample(x, orig_sr=rate, target_sr=SAMPLE_RATE, res_type="soxr_hq")
+        assert ours.dtype == ref.dtype and ours.shape == ref.shape
+        assert np.array_equal(ours, ref), (rate, n)
 
 
 def test_silence_is_valid_and_finite():

@@ -68,3 +68,39 @@ def test_animate_other_formats(tmp_path, fmt):
     out = tmp_path / f"clip.{fmt}"
     assert main(["animate", str(CLIP), "--text", TEXT, "--backend", "procedural", "-o", str(out)]) == 0
     assert out.stat().st_size > 0
+
+
+def _fresh_interpreter(script: str) -> dict:
+    """Run ``script`` in a new Python process (this one has imported everything by now) and return its JSON."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_animating_with_the_model_never_loads_librosa_or_numba(tmp_path):
+    """librosa's first call compiles numba kernels (seconds in every cold process); the model backend's front end
+    is numpy, and only the teacher (backend procedural) may load librosa."""
+    out = tmp_path / "clip.json"
+    script = f"""
+import json, sys
+from speechmesh.cli import main
+assert main(["animate", {str(CLIP)!r}, "--text", {TEXT!r}, "-o", {str(out)!r}]) == 0
+print(json.dumps(sorted({{m.split(".")[0] for m in sys.modules}} & {{"librosa", "numba", "llvmlite"}})))
+"""
+    assert _fresh_interpreter(script) == []
+    assert json.loads(out.read_text())["frame_count"] == round(sf.info(str(CLIP)).duration * 25)
+
+
+def test_the_command_line_parser_loads_no_audio_or_model_stack():
+    """Every command builds the whole parser first: it must not import what only some commands use."""
+    script = """
+import json, sys
+from speechmesh.cli import build_parser
+build_parser().parse_args(["animate", "a.wav", "-o", "a.json"])
+heavy = {"scipy", "torch", "onnxruntime", "librosa", "numba", "transformers", "soundfile", "pocketsphinx", "fastapi"}
+print(json.dumps(sorted({m.split(".")[0] for m in sys.modules} & heavy)))
+"""
+    assert _fresh_interpreter(script) == []

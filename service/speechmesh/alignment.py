@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .audio import SAMPLE_RATE, Audio
+from .audio import SAMPLE_RATE, Audio, resample_16k
 from .errors import InvalidTextError
 from .text import normalise_transcript, validate_transcript
 from .words import Phone, Word
@@ -294,9 +294,7 @@ def _pcm16(audio: Audio) -> tuple[np.ndarray, int]:
     """
     x = audio.samples
     if audio.sample_rate != SAMPLE_RATE:
-        import librosa
-
-        x = librosa.resample(x, orig_sr=int(audio.sample_rate), target_sr=SAMPLE_RATE, res_type="soxr_hq")
+        x = resample_16k(x, int(audio.sample_rate))
     x = np.asarray(x, dtype=np.float64)
     peak = float(np.max(np.abs(x))) if x.size else 0.0
     if peak > 0:

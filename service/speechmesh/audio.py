@@ -2,14 +2,14 @@
 
 Decoding (``decode_audio``, ``audio_from_array``) accepts WAV (16/24/32-bit integer or float), FLAC,
 OGG/Vorbis (and Opus), MP3 and AIFF at any sample rate and channel count. Channels are averaged to
-mono and the signal is resampled to 16 kHz with soxr (librosa's ``soxr_hq``). Decoding never changes
+mono and the signal is resampled to 16 kHz with soxr's HQ filter (``resample_16k``). Decoding never changes
 the loudness: the samples are the file's, only downmixed and resampled. The duration limit is
 checked from the file header before the samples are decoded, so an overlong upload is refused
 without decoding it; the read is also capped at the limit in case the header lies, and is
 downmixed block by block so memory follows the mono signal, not the header's channel count.
 
-Features (``mel_features``), as in Fan et al. 2022 §4.2.1: a 128-band librosa mel power
-spectrogram in dB, one vector per animation frame. Choices:
+Features (``mel_features``), as in Fan et al. 2022 §4.2.1: a 128-band mel power spectrogram in dB, one
+vector per animation frame. Choices:
 
 * Loudness: before the mel the waveform is scaled so that its *active* RMS is ``TARGET_RMS``
   (-26 dBFS, the conventional active speech level of ITU-T P.56). "Active" means the 50 ms blocks
@@ -24,8 +24,12 @@ spectrogram in dB, one vector per animation frame. Choices:
   frame *i* covers ``[i / fps, (i + 1) / fps)`` and gets the time-weighted mean *power* of the fine
   intervals it overlaps (clipped to the audio), which is then converted to dB. Every frame boundary
   is computed from its index, so no error accumulates, and any fps works.
-* dB with a fixed reference: ``power_to_db(ref=1.0, amin=1e-10, top_db=None)``, so a frame's value
-  does not depend on the loudest moment of its clip. Digital silence maps to -100 dB.
+* dB with a fixed reference, ``10 log10(max(power, 1e-10))``, so a frame's value does not depend on the
+  loudest moment of its clip. Digital silence maps to -100 dB.
+* The STFT, the Slaney mel filterbank and the dB are plain numpy, written to give librosa's
+  ``stft(center=True)``, ``filters.mel(htk=False, norm="slaney")`` and ``power_to_db`` (what the models were
+  trained on) to within 1e-4 dB (tests/test_audio.py compares them): librosa's first call compiles numba
+  kernels and imports scipy.signal, seconds a cold process would spend on every request path.
 * The frame count is ``frame_count(duration, fps)``: Python's round(duration * fps) (ties to even), >= 1.
 
 ``loudness_envelope`` gives, per frame, the RMS of the same loudness-normalised waveform in a 40 ms
@@ -41,7 +45,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
-import librosa
 import numpy as np
 import soundfile as sf
 
@@ -225,8 +228,27 @@ def _finish(mono: np.ndarray, rate: int, max_seconds: float) -> Audio:
 def _resample(samples: np.ndarray, rate: int) -> np.ndarray:
     if rate == SAMPLE_RATE:
         return samples
-    out = librosa.resample(samples, orig_sr=rate, target_sr=SAMPLE_RATE, res_type="soxr_hq")
-    return np.ascontiguousarray(out, dtype=np.float32)
+    return np.ascontiguousarray(resample_16k(samples, rate), dtype=np.float32)
+
+
+def resample_16k(samples: np.ndarray, rate: int) -> np.ndarray:
+    """``samples`` (1-D, float32 or float64) at ``rate`` Hz resampled to SAMPLE_RATE, in the same dtype.
+
+    soxr's HQ filter, cut or zero-padded to ceil(n * 16000 / rate) samples: the same samples, bit for bit, as
+    ``librosa.resample(..., res_type="soxr_hq")``, which the models' training data went through.
+    """
+    import soxr  # a small C extension; imported here so that only resampling requests load it
+
+    x = np.asarray(samples)
+    if int(rate) == SAMPLE_RATE:
+        return x
+    n_out = int(math.ceil(len(x) * (SAMPLE_RATE / float(rate))))
+    y = soxr.resample(x, int(rate), SAMPLE_RATE, quality="HQ")
+    if len(y) > n_out:
+        y = y[:n_out]
+    elif len(y) < n_out:
+        y = np.pad(y, (0, n_out - len(y)))
+    return y.astype(x.dtype, copy=False)
 
 
 def _check_limit(max_seconds: float) -> None:
@@ -295,10 +317,9 @@ def mel_features(audio: Audio, fps: float = 25.0, n_mels: int = N_MELS) -> np.nd
     x = x * np.float32(loudness_gain(x))
     if len(x) < N_FFT:  # only for hand-built Audio under 64 ms; trailing zeros lie outside every frame's interval
         x = np.pad(x, (0, N_FFT - len(x)))
-    spec = np.abs(librosa.stft(x, n_fft=N_FFT, hop_length=FINE_HOP, win_length=FINE_WIN, window="hann", center=True))
-    fine = (mel_basis(int(n_mels)) @ (spec.astype(np.float64) ** 2)).T  # (n_fine, n_mels)
+    fine = fine_mel_power(x, mel_basis(int(n_mels)))
     pooled = pool_fine_frames(fine, duration, fps)
-    return librosa.power_to_db(pooled, ref=1.0, amin=DB_AMIN, top_db=None).astype(np.float32)
+    return power_to_db(pooled).astype(np.float32)
 
 
 def loudness_envelope(audio: Audio, fps: float = 25.0, window_s: float = 0.04) -> np.ndarray:
@@ -336,11 +357,74 @@ def _model_rate_samples(audio: Audio) -> np.ndarray:
     return _resample(audio.samples, int(audio.sample_rate))
 
 
+_STFT_BLOCK = 2048  # fine frames per FFT call: bounds the temporary complex spectrum to ~16 MB for any clip
+
+
+def fine_mel_power(x: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """Mel power of every fine frame, (1 + len(x) // FINE_HOP, n_mels) float64.
+
+    Frame j is the ``fine_window()`` applied to ``x[160 j - 512 : 160 j + 512]`` with zeros outside the signal
+    (librosa's ``stft(center=True, pad_mode="constant")``), its power spectrum taken in float64.
+    """
+    half = N_FFT // 2
+    padded = np.pad(np.asarray(x, dtype=np.float32), (half, half))
+    frames = np.lib.stride_tricks.sliding_window_view(padded, N_FFT)[::FINE_HOP]
+    window = fine_window()
+    out = np.empty((len(frames), basis.shape[0]), np.float64)
+    for a in range(0, len(frames), _STFT_BLOCK):
+        spec = np.fft.rfft(frames[a : a + _STFT_BLOCK] * window, axis=1)
+        out[a : a + _STFT_BLOCK] = (spec.real**2 + spec.imag**2) @ basis.T
+    return out
+
+
+def power_to_db(power: np.ndarray) -> np.ndarray:
+    """Power in dB against a fixed reference of 1, floored at DB_AMIN (-100 dB)."""
+    return 10.0 * np.log10(np.maximum(DB_AMIN, power))
+
+
+@lru_cache(maxsize=1)
+def fine_window() -> np.ndarray:
+    """The fine STFT's window: a periodic Hann of FINE_WIN samples centred in N_FFT zeros (float64, read-only)."""
+    n = np.arange(FINE_WIN)
+    hann = 0.5 - 0.5 * np.cos(2.0 * np.pi * n / FINE_WIN)
+    left = (N_FFT - FINE_WIN) // 2
+    window = np.zeros(N_FFT)
+    window[left : left + FINE_WIN] = hann
+    window.setflags(write=False)
+    return window
+
+
+def _hz_to_mel(hz: np.ndarray) -> np.ndarray:
+    """Slaney's mel scale (Auditory Toolbox): linear, 200/3 Hz per mel, up to 1 kHz (mel 15), logarithmic above."""
+    hz = np.asarray(hz, dtype=np.float64)
+    log_step = math.log(6.4) / 27.0
+    linear = hz / (200.0 / 3.0)
+    return np.where(hz >= 1000.0, 15.0 + np.log(np.maximum(hz, 1e-10) / 1000.0) / log_step, linear)
+
+
+def _mel_to_hz(mel: np.ndarray) -> np.ndarray:
+    mel = np.asarray(mel, dtype=np.float64)
+    log_step = math.log(6.4) / 27.0
+    return np.where(mel >= 15.0, 1000.0 * np.exp(log_step * (mel - 15.0)), mel * (200.0 / 3.0))
+
+
 @lru_cache(maxsize=8)
 def mel_basis(n_mels: int) -> np.ndarray:
-    """The mel filterbank (n_mels × N_FFT/2+1) that mel_features uses."""
-    basis = librosa.filters.mel(sr=SAMPLE_RATE, n_fft=N_FFT, n_mels=n_mels, fmin=0.0, fmax=SAMPLE_RATE / 2)
-    return basis.astype(np.float64)
+    """The mel filterbank (n_mels × N_FFT/2+1) that mel_features uses, float64 (read-only).
+
+    Triangles on Slaney's mel scale from 0 Hz to Nyquist, each of unit area (Slaney normalisation: height
+    2 / its width in Hz), over the FFT bins' frequencies. The weights are rounded to float32, as the filterbank
+    the models were trained with was (librosa's default dtype).
+    """
+    edges = _mel_to_hz(np.linspace(_hz_to_mel(0.0), _hz_to_mel(SAMPLE_RATE / 2), n_mels + 2))
+    freqs = np.arange(N_FFT // 2 + 1) * (SAMPLE_RATE / N_FFT)
+    lo, centre, hi = edges[:-2, None], edges[1:-1, None], edges[2:, None]
+    rising = (freqs[None, :] - lo) / (centre - lo)
+    falling = (hi - freqs[None, :]) / (hi - centre)
+    weights = np.maximum(0.0, np.minimum(rising, falling)) * (2.0 / (hi - lo))
+    basis = weights.astype(np.float32).astype(np.float64)
+    basis.setflags(write=False)
+    return basis
 
 
 def pool_fine_frames(fine: np.ndarray, duration: float, fps: float, first: int = 0,

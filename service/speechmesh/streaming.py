@@ -28,7 +28,6 @@ from .audio import (
     ACTIVE_GATE_DB,
     DB_AMIN,
     FINE_HOP,
-    FINE_WIN,
     LOUDNESS_BLOCK_S,
     MIN_ACTIVE_RMS,
     MIN_SECONDS,
@@ -37,6 +36,7 @@ from .audio import (
     SAMPLE_RATE,
     TARGET_RMS,
     Audio,
+    fine_window,
     frame_count,
     mel_basis,
     pool_fine_frames,
@@ -152,12 +152,10 @@ class StreamingMel:
     """
 
     def __init__(self, n_mels: int = N_MELS) -> None:
-        import librosa
-
         self.samples = _Growing((), np.float32)
         self.fine = _Growing((n_mels,), np.float64)  # mel power at gain 1
         self._basis = mel_basis(n_mels)
-        self._window = librosa.util.pad_center(librosa.filters.get_window("hann", FINE_WIN, fftbins=True), size=N_FFT)
+        self._window = fine_window()
         self._blocks = _Growing((), np.float64)
         self.ended = False
 

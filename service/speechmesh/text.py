@@ -12,8 +12,6 @@ from __future__ import annotations
 import re
 import unicodedata
 
-from num2words import num2words
-
 from .errors import InvalidTextError
 
 MAX_TRANSCRIPT_CHARS = 5000
@@ -136,6 +134,8 @@ def _expand_abbreviations(text: str) -> str:
 
 
 def _words(n: int, **kwargs: object) -> str:
+    from num2words import num2words  # loads every language (0.1 s): only transcripts with numbers need it
+
     return num2words(n, lang="en", **kwargs)
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .alignment import Alignment, align
-from .audio import SAMPLE_RATE, Audio
+from .audio import SAMPLE_RATE, Audio, resample_16k
 from .errors import InvalidTextError, ModelDirError
 from .words import Word
 
@@ -120,9 +120,7 @@ def transcribe_and_align(audio: Audio) -> tuple[Transcription, Alignment]:
 def _samples_16k(audio: Audio) -> np.ndarray:
     x = np.asarray(audio.samples, dtype=np.float32)
     if audio.sample_rate != SAMPLE_RATE:
-        import librosa
-
-        x = librosa.resample(x, orig_sr=int(audio.sample_rate), target_sr=SAMPLE_RATE, res_type="soxr_hq")
+        x = resample_16k(x, int(audio.sample_rate))
     return np.ascontiguousarray(x, dtype=np.float32)
 
 

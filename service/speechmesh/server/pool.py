@@ -33,6 +33,7 @@ import math
 import multiprocessing
 import os
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -171,19 +172,28 @@ def pick_batch(lengths: Sequence[int], max_size: int, max_padding: float) -> lis
 _WORKER_PIPELINE: Pipeline | None = None  # in a worker process
 
 
-def _set_compute_threads(n: int) -> Callable[[], None]:
-    """Torch's and BLAS's thread pools in this process to ``n`` threads; returns what puts them back."""
-    import scipy.linalg  # noqa: F401 - scipy's own OpenBLAS, which a request would load later, beyond the limit
-    import torch
+def _set_compute_threads(n: int, *, preload_scipy: bool = False) -> Callable[[], None]:
+    """Torch's and BLAS's thread pools in this process to ``n`` threads; returns what puts them back.
+
+    Torch only when it is loaded: the ONNX engine never imports it, and importing it here would add seconds to every
+    start-up. ``preload_scipy``: load scipy's own OpenBLAS first, so that the limit covers it, for a process that
+    will run preprocessing in threads (avatar retargeting loads it later, beyond threadpoolctl's reach); processes
+    forked from the forkserver have the limit from their environment instead (``_start_forkserver``).
+    """
+    if preload_scipy:
+        import scipy.linalg  # noqa: F401 - see above
     from threadpoolctl import threadpool_limits
 
-    torch_before = torch.get_num_threads()
-    torch.set_num_threads(n)
+    torch = sys.modules.get("torch")
+    torch_before = torch.get_num_threads() if torch is not None else None
+    if torch is not None:
+        torch.set_num_threads(n)
     blas = threadpool_limits(limits=n, user_api="blas")
 
     def restore() -> None:
         blas.restore_original_limits()
-        torch.set_num_threads(torch_before)
+        if torch is not None and torch_before is not None:
+            torch.set_num_threads(torch_before)
 
     return restore
 
@@ -197,9 +207,10 @@ class _ComputeThreads:
         self._holders = 0
         self._restore: Callable[[], None] | None = None
 
-    def hold(self, n: int) -> Callable[[], None]:
+    def hold(self, n: int, preload_scipy: bool = False) -> Callable[[], None]:
         with self._lock:
-            undo = _set_compute_threads(n)  # again at every hold: libraries loaded since the last one get it too
+            # again at every hold: libraries loaded since the last one get it too
+            undo = _set_compute_threads(n, preload_scipy=preload_scipy)
             if self._holders == 0:
                 self._restore = undo  # the limits from before the first hold are what the last release restores
             self._holders += 1
@@ -221,7 +232,7 @@ class _ComputeThreads:
 _COMPUTE_THREADS = _ComputeThreads()
 
 
-def limit_compute_threads(n: int) -> Callable[[], None]:
+def limit_compute_threads(n: int, preload_scipy: bool = False) -> Callable[[], None]:
     """Hold torch's and BLAS's thread pools in this process to ``n`` threads; returns what lets go of the hold.
 
     The server's parallelism is its workers. Left at one thread per core, OpenBLAS's idle threads busy-wait after
@@ -229,7 +240,7 @@ def limit_compute_threads(n: int) -> Callable[[], None]:
     request at a time, preprocessing kept 1.7 cores busy instead of 1 (docs/benchmarks.md, REST CPU per request).
     Giving torch's count back is best effort: OpenMP keeps it per thread, for threads that have already run torch.
     """
-    return _COMPUTE_THREADS.hold(n)
+    return _COMPUTE_THREADS.hold(n, preload_scipy)
 
 
 def _init_process(settings: PipelineSettings, warmup: bool, torch_threads: int) -> None:
@@ -366,24 +377,33 @@ class WorkerPool:
                 self._reset_after_close()
             self._started = True
         s = self.settings
-        if self.pipeline.has_model:
-            # the first model worker is the shared pipeline; each further one gets its own session
-            self._model_pipelines = [self.pipeline] + [Pipeline(self.pipeline.settings)
-                                                       for _ in range(s.inference_workers - 1)]  # fmt: skip
-            for p in self._model_pipelines:
-                _warm_model(p)
-        self.pipeline.template  # noqa: B018 - finish() needs it
-        # Preprocessing threads, encodes and the torch engine run in this process too (after loading: threadpoolctl
-        # sets only the libraries loaded so far); close() lets go.
-        self._release_threads = limit_compute_threads(s.torch_threads)
+        processes = s.prepare_mode == "process"
         try:
-            self._executor = self._make_executor()
-            self._warm_workers()
+            warming: list[Future] = []
+            if processes:
+                # Started first, so that the forkserver's preload and the workers' warm-up (their own processes)
+                # run while this one loads the model: seconds off the time to ready.
+                self._executor = self._make_executor()
+                warming = [self._executor.submit(_process_pid) for _ in range(s.workers)]
+            if self.pipeline.has_model:
+                # the first model worker is the shared pipeline; each further one gets its own session
+                self._model_pipelines = [self.pipeline] + [Pipeline(self.pipeline.settings)
+                                                           for _ in range(s.inference_workers - 1)]  # fmt: skip
+                for p in self._model_pipelines:
+                    _warm_model(p)
+            self.pipeline.template  # noqa: B018 - finish() needs it
+            # Preprocessing threads, encodes and the torch engine run in this process too (after loading:
+            # threadpoolctl sets only the libraries loaded so far); close() lets go.
+            self._release_threads = limit_compute_threads(s.torch_threads, preload_scipy=not processes)
+            if not processes:
+                self._executor = self._make_executor()
+            self._warm_workers(warming)
         except BaseException:  # nothing started: let go of the limits and the processes; a later start() tries afresh
             if self._executor is not None:
                 self._executor.shutdown(wait=False, cancel_futures=True)
                 self._executor = None
             self._release_threads()
+            self._release_threads = lambda: None
             self._started = False
             raise
         self._threads = [threading.Thread(target=self._coordinate, name="speechmesh-coordinator", daemon=True)]
@@ -422,7 +442,8 @@ class WorkerPool:
         return ProcessPoolExecutor(s.workers, mp_context=ctx, initializer=_init_process,
                                    initargs=(self.pipeline.settings, s.warmup, s.torch_threads))  # fmt: skip
 
-    def _warm_workers(self) -> None:
+    def _warm_workers(self, started: Sequence[Future] = ()) -> None:
+        """Wait until every preprocessing worker is up and warm; ``started``: process probes already submitted."""
         assert self._executor is not None
         s = self.settings
         if s.prepare_mode == "thread":
@@ -436,11 +457,11 @@ class WorkerPool:
                 for f in [self._executor.submit(warm) for _ in range(s.workers)]:
                     f.result()
             return
-        seen: set[int] = set()
+        seen: set[int] = {f.result() for f in started}
         for _ in range(20):  # start every process; each warms itself up in its initializer
-            seen.update(f.result() for f in [self._executor.submit(_process_pid) for _ in range(s.workers)])
             if len(seen) >= s.workers:
                 break
+            seen.update(f.result() for f in [self._executor.submit(_process_pid) for _ in range(s.workers)])
 
     @property
     def ready(self) -> bool:

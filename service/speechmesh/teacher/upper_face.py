@@ -23,7 +23,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
-import librosa
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
@@ -118,6 +117,8 @@ def pitch_semitones(
     x = audio.samples
     if len(x) < frame_length:
         return np.full(len(times), np.nan)
+    import librosa  # only the teacher tracks pitch: the model backend must not load librosa and numba
+
     f0 = librosa.yin(x, fmin=F0_MIN, fmax=F0_MAX, sr=sr, frame_length=frame_length, hop_length=hop, center=True)
     f0_times = np.arange(len(f0)) * hop / sr
     owner = np.clip(np.floor(f0_times * fps).astype(np.int64), 0, len(times) - 1)  # animation frame of each

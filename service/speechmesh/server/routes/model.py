@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter, Query
-from fastapi.encoders import jsonable_encoder
 from fastapi.responses import JSONResponse
 
 from ...pipeline import BACKENDS
@@ -28,6 +27,8 @@ async def model_card(pool: PoolDep) -> JSONResponse:
     if not pool.pipeline.has_model:
         raise ModelUnavailableError("no model is loaded; this server animates with backend 'procedural' only "
                                     "(GET /v1/styles?backend=procedural).")  # fmt: skip
+    from fastapi.encoders import jsonable_encoder  # loads pydantic.v1 (0.15 s): not on the start-up path
+
     return JSONResponse(jsonable_encoder(pool.pipeline.predictor.card.to_json()))
 
 
