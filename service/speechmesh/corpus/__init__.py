@@ -1,7 +1,8 @@
 """Training corpora: synthetic speech from espeak-ng and festival, and real speech, labelled by the teacher rig.
 
 The names below are loaded on first use (PEP 562): ``speechmesh``'s argument parser imports ``corpus.cli`` for
-every command, and importing this package must not load the augmenter's scipy.signal (seconds in a cold process).
+every command, and importing this package must not load what synthesis and labelling use (scipy.signal alone
+takes seconds in a cold process).
 """
 
 from __future__ import annotations
@@ -9,14 +10,16 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
+# eager: a function of the same name as its module, which a lazy import would shadow with the module
+from .augment import augment
+
 if TYPE_CHECKING:
-    from .augment import augment
     from .real import RealSummary, pseudo_label_real
     from .sentences import Sentence, generate_sentences
     from .synth import SynthSummary, synth_corpus
     from .voices import SynthesisError, Voice, available_voices, speak
 
-_HOME = {"augment": "augment", "RealSummary": "real", "pseudo_label_real": "real", "Sentence": "sentences",
+_HOME = {"RealSummary": "real", "pseudo_label_real": "real", "Sentence": "sentences",
          "generate_sentences": "sentences", "SynthSummary": "synth", "synth_corpus": "synth",
          "SynthesisError": "voices", "Voice": "voices", "available_voices": "voices", "speak": "voices"}  # fmt: skip
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.signal import fftconvolve
 
 SNR_RANGE_DB: tuple[float, float] = (10.0, 40.0)
 GAIN_RANGE_DB: tuple[float, float] = (-12.0, 6.0)
@@ -53,6 +52,8 @@ def room_impulse_response(sr: int, rt60: float, drr_db: float, rng: np.random.Ge
 
 def reverberate(samples: np.ndarray, ir: np.ndarray) -> np.ndarray:
     """Convolve with an impulse response, keeping the input's length (the tail past the end is cut)."""
+    from scipy.signal import fftconvolve  # seconds to import: only synthesis needs it, not the command line
+
     return fftconvolve(np.asarray(samples, dtype=np.float64), ir)[: len(samples)]
 
 
