@@ -375,13 +375,24 @@ class _Decoders:
         pocketsphinx.set_loglevel("FATAL")  # "Final result does not match the grammar" is an expected outcome
         self._ps = pocketsphinx
         self._new_aligner()
-        self.loop = pocketsphinx.Decoder(
-            lm=None,
-            allphone=pocketsphinx.get_model_path("en-us/en-us-phone.lm.bin"),
-            bestpath=False,
-            loglevel="FATAL",
-        )
-        self.logmath = self.loop.get_logmath()
+        self._loop = None  # the phone loop, made on first need: only fits near the threshold are checked with it
+
+    @property
+    def logmath(self):
+        """The current aligner's log tables (every decoder here uses the same base), asked for each time so that no
+        reference outlives an aligner that ``make_room`` replaced."""
+        return self.aligner.get_logmath()
+
+    @property
+    def loop(self):
+        if self._loop is None:
+            self._loop = self._ps.Decoder(
+                lm=None,
+                allphone=self._ps.get_model_path("en-us/en-us-phone.lm.bin"),
+                bestpath=False,
+                loglevel="FATAL",
+            )
+        return self._loop
 
     def _new_aligner(self) -> None:
         self.aligner = self._ps.Decoder(lm=None, bestpath=False, loglevel="FATAL", **_FAST)

@@ -277,10 +277,31 @@ def _get_model(name_or_path: str | None) -> _TextModel:
     return cached
 
 
+# config.json keys that hold a Hugging Face model's hidden size (BERT family, GPT-2, T5/BART, DistilBERT).
+_HIDDEN_SIZE_KEYS = ("hidden_size", "n_embd", "d_model", "dim")
+
+
+def _configured_dim(path: str) -> int | None:
+    """The hidden size config.json states, so that sizing zeros (audio-only requests) loads no model."""
+    import json
+
+    try:
+        config = json.loads((Path(path) / "config.json").read_text())
+    except (OSError, ValueError):
+        return None
+    for key in _HIDDEN_SIZE_KEYS:
+        value = config.get(key)
+        if isinstance(value, int) and not isinstance(value, bool) and value > 0:
+            return value
+    return None
+
+
 def text_model_info(name_or_path: str | None = None) -> TextModelInfo:
-    """Name, folder and per-word vector size of a text model (loads it into the process cache)."""
+    """Name, folder and per-word vector size of a text model (the size from its config.json where it says one;
+    otherwise the model is loaded into the process cache to find it)."""
     path = resolve_text_model(name_or_path)
-    return TextModelInfo(DEFAULT_TEXT_MODEL if _is_default(name_or_path) else path, path, _get_model(path).dim)
+    dim = _configured_dim(path) or _get_model(path).dim
+    return TextModelInfo(DEFAULT_TEXT_MODEL if _is_default(name_or_path) else path, path, dim)
 
 
 def _window_starts(n_tokens: int, window: int) -> list[int]:
