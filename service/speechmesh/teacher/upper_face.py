@@ -23,12 +23,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
-import librosa
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 from ..audio import Audio
 from ..words import Phone, Word
+from .pitch import yin
 from .visemes import VOICED, normalise_phone
 
 # Pitch analysis: YIN on 10 ms hops; speech f0 lies in 65-400 Hz for nearly all adult and child voices.
@@ -118,7 +118,7 @@ def pitch_semitones(
     x = audio.samples
     if len(x) < frame_length:
         return np.full(len(times), np.nan)
-    f0 = librosa.yin(x, fmin=F0_MIN, fmax=F0_MAX, sr=sr, frame_length=frame_length, hop_length=hop, center=True)
+    f0 = yin(x, fmin=F0_MIN, fmax=F0_MAX, sr=sr, frame_length=frame_length, hop_length=hop, center=True)
     f0_times = np.arange(len(f0)) * hop / sr
     owner = np.clip(np.floor(f0_times * fps).astype(np.int64), 0, len(times) - 1)  # animation frame of each
     voiced = _voiced_frames(phones, times, level_db)[owner] & np.isfinite(f0)
