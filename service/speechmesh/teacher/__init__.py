@@ -2,7 +2,7 @@
 backend). See ``rig.teacher_weights``.
 
 The names below are loaded on first use (PEP 562): the model backend imports ``teacher.constraints`` alone, and
-importing this package must not pull in the rig's pitch tracker and filters (librosa, numba, scipy.ndimage) for it.
+importing this package must not pull in the rig, its pitch tracker and its filters (scipy.ndimage) for it.
 """
 
 from __future__ import annotations
