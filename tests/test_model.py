@@ -8,8 +8,10 @@ from dataclasses import MISSING, fields
 from pathlib import Path
 
 import numpy as np
+import onnx
 import pytest
 import torch
+from torch.nn import functional as F
 
 from speechmesh.errors import ModelDirError, UnknownStyleError
 from speechmesh.model import (
@@ -19,11 +21,13 @@ from speechmesh.model import (
     ModelConfig,
     TensorFusion,
     TextOnly,
+    contracted_outer_linear,
     count_parameters,
+    sequence_mask,
     tensor_fusion,
 )
 from speechmesh.modeldir import ModelCard, load_model_dir, save_model_dir
-from speechmesh.onnx_export import OnnxRunner, export_onnx
+from speechmesh.onnx_export import OnnxRunner, export_model, export_onnx
 from speechmesh.onnx_parity import parity_check
 from speechmesh.styles import style_vector
 from speechmesh.training import TrainSettings
@@ -249,3 +253,60 @@ def test_every_config_field_has_a_default_and_a_comment():
         assert f.default is not MISSING, f.name
         (line,) = [s for s in source if s.strip().startswith(f"{f.name}:")]
         assert "  # " in line, f"ModelConfig.{f.name} has no comment saying what it is"
+
+
+def test_the_contracted_fusion_gives_the_outer_products_linear_layer_with_random_weights():
+    g = torch.Generator().manual_seed(3)
+    for b, t, i, j, o in [(1, 250, 129, 65, 128), (3, 17, 5, 7, 4)]:
+        a, txt = torch.randn(b, t, i, generator=g), torch.randn(b, t, j, generator=g)
+        weight, bias = torch.randn(o, i * j, generator=g) / (i * j) ** 0.5, torch.randn(o, generator=g)
+        ref = F.linear(torch.einsum("bti,btj->btij", a, txt).flatten(-2), weight, bias)  # the formula, spelt out
+        got = contracted_outer_linear(a, txt, weight.view(o, i, j), bias)
+        assert got.shape == (b, t, o)
+        torch.testing.assert_close(got, ref, atol=1e-5, rtol=0)
+        weight[0, 1] += 1.0  # one weight of the flattened layout matters in the right place: (i=0, j=1)
+        moved = contracted_outer_linear(a, txt, weight.view(o, i, j), bias) - got
+        torch.testing.assert_close(moved[..., 0], a[..., 0] * txt[..., 1], atol=1e-5, rtol=0)
+
+
+def test_the_contracted_fusion_gives_the_bundled_models_first_decoder_layer_on_its_own_features():
+    model, _ = load_model_dir(BUNDLED)
+    cfg = model.cfg
+    mel, text, style, lens, present = random_batch(cfg, [250, 120])
+    with torch.no_grad():
+        mask = sequence_mask(lens, mel.shape[1])
+        h_audio = model.audio_encoder((mel - model.mel_mean) / model.mel_std, style, mask)
+        h_text = model.text_encoder(text, mask)
+        fc_in = model.decoder.fc_in
+        ref = F.linear(tensor_fusion(h_audio, h_text), fc_in.weight, fc_in.bias)  # B × T × 8385 → B × T × 128
+        a, t = model.fusion(h_audio, h_text, style)
+        got = contracted_outer_linear(a, t, fc_in.weight.view(128, 129, 65), fc_in.bias)
+        assert torch.equal(fc_in((a, t)), ref)  # torch itself runs the outer product (faster there; see the class)
+    assert ref.abs().max() > 1  # real activations, not a degenerate all-zero check
+    torch.testing.assert_close(got, ref, atol=1e-5, rtol=0)
+
+
+def test_the_bundled_models_onnx_graph_contracts_the_fusion_uses_fused_lstms_and_matches_torch(tmp_path):
+    path = export_onnx(BUNDLED, tmp_path / "model.onnx")
+    graph = onnx.load(str(path)).graph
+    shapes = {tuple(i.dims) for i in graph.initializer}
+    assert (129, 128 * 65) in shapes  # the fc_in weight as the contraction's I × O·J constant
+    assert not any(8385 in s for s in shapes)  # no weight over the 8385-wide outer product
+    ops = [n.op_type for n in graph.node]
+    assert ops.count("LSTM") == 5 and not {"Loop", "Scan"} & set(ops)  # ONNX Runtime's fused LSTM kernel
+    assert parity_check(BUNDLED, path) <= 1e-5
+    model, _ = load_model_dir(BUNDLED)
+    old = export_model(model, tmp_path / "outer.onnx", contract_fusion=False)  # the graph before, for the benchmark
+    assert any(8385 in tuple(i.dims) for i in onnx.load(str(old)).graph.initializer)
+    assert model.decoder.fc_in.contract_in_export  # the export's choice did not stick to the model
+    assert parity_check(BUNDLED, old) <= 1e-5
+
+
+def test_ablations_keep_a_plain_first_decoder_layer_over_their_features():
+    for variant, width in [
+        ({"fusion": "concat"}, 128 + 64),
+        ({"modalities": "audio"}, 128),
+        ({"modalities": "text"}, 64 + 2),
+    ]:
+        model = JointAudioTextModel(ModelConfig(text_dim=8, n_styles=2, output_dim=4, **variant))
+        assert type(model.decoder.fc_in) is torch.nn.Linear and model.decoder.fc_in.in_features == width

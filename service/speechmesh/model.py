@@ -5,6 +5,9 @@
     H^m = [H^a; 1] ⊗ [H^l; 1]   (129 × 65 = 8385 per frame)
     H^m ─ FC 128 ─ BiLSTM 128 ─ BiLSTM 128 ─ FC out  (vertex offsets 3V, or basis weights K)
 
+The FC on H^m is linear in each factor, so the exported graph contracts its weight (128 × 129 × 65) with the two
+factors instead of forming H^m (``OuterProductLinear``); the weights and their names are those of the plain FC.
+
 Reading of the paper's "128 filters of size 3 × 3": the convolutions are temporal (§3.3, eq. 1 sums over
 time steps only), so each filter spans 3 frames with dilation l and all 128 input channels (the mel bands,
 then the previous layer's 128 filters). A 2-D 3×3 kernel over (time, mel) would leave 128 × 128 maps per
@@ -208,40 +211,72 @@ class BiLSTM(nn.Module):
         return torch.cat([fwd, reverse_within_length(bwd, lengths)], dim=-1)  # B × T × 2H
 
 
-class Decoder(nn.Module):
-    """FC 128, two bidirectional LSTMs of 128, FC to the output space (eq. 3)."""
-
-    def __init__(self, cfg: ModelConfig) -> None:
-        super().__init__()
-        self.fc_in = nn.Linear(cfg.fused_dim, cfg.decoder_dim)
-        sizes = [cfg.decoder_dim] + [2 * cfg.decoder_lstm_hidden] * (cfg.decoder_lstm_layers - 1)
-        self.lstms = nn.ModuleList(BiLSTM(s, cfg.decoder_lstm_hidden) for s in sizes)
-        self.fc_out = nn.Linear(2 * cfg.decoder_lstm_hidden, cfg.output_dim)
-
-    def forward(self, fused: torch.Tensor, lengths: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        h = self.fc_in(fused)  # B × T × F → B × T × decoder_dim
-        for lstm in self.lstms:
-            h = lstm(h, lengths)  # B × T × 2·decoder_lstm_hidden
-        return self.fc_out(h) * mask.unsqueeze(-1)  # B × T × O
+def with_one(x: torch.Tensor) -> torch.Tensor:
+    """B × T × C → B × T × (C+1): a constant 1 appended to every frame (eq. 2's [H; 1])."""
+    return torch.cat([x, x.new_ones(*x.shape[:-1], 1)], dim=-1)
 
 
 def tensor_fusion(audio: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
-    """[H^a; 1] ⊗ [H^l; 1] per frame (eq. 2), flattened: B × T × (A+1)(L+1)."""
-    ones = audio.new_ones(*audio.shape[:-1], 1)  # B × T × 1
-    a = torch.cat([audio, ones], dim=-1)  # B × T × (A+1)
-    t = torch.cat([text, ones], dim=-1)  # B × T × (L+1)
-    return (a.unsqueeze(-1) * t.unsqueeze(-2)).flatten(-2)  # B × T × (A+1) × (L+1) → B × T × (A+1)(L+1)
+    """[H^a; 1] ⊗ [H^l; 1] per frame (eq. 2), flattened: B × T × (A+1)(L+1). The definition, which
+    ``OuterProductLinear`` computes the decoder's first layer of without forming it at inference."""
+    return outer_product(with_one(audio), with_one(text))
+
+
+def outer_product(a: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """a ⊗ t per frame, flattened row-major (a's index major): B × T × I, B × T × J → B × T × I·J."""
+    return (a.unsqueeze(-1) * t.unsqueeze(-2)).flatten(-2)  # B × T × I × J → B × T × I·J
+
+
+def contracted_outer_linear(a: torch.Tensor, t: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``F.linear(outer_product(a, t), weight.flatten(1), bias)`` without the B × T × I·J outer product.
+
+    weight is O × I × J (the Linear's O × I·J, row-major over (i, j)): out[o] = Σ_i a[i] Σ_j W[o, i, j] t[j] + b[o].
+    The audio side is contracted first, one GEMM (B·T × I) @ (I × O·J), then each frame's O × J block is dotted with
+    its t. The FLOPs are those of the outer product's GEMM either way; this order leaves an O·J = 8320-wide
+    intermediate (the text side first would leave O·I = 16512) and was the fastest under ONNX Runtime
+    (benchmarks/model_stage.py; docs/benchmarks.md)."""
+    o, i, j = weight.shape  # plain ints in the export too, so the weight's transpose folds into a constant
+    w = weight.transpose(0, 1).reshape(i, o * j)  # I × O·J
+    v = (a @ w).unflatten(-1, (o, j))  # B × T × O × J
+    return (v @ t.unsqueeze(-1)).squeeze(-1) + bias  # B × T × O × 1 → B × T × O
 
 
 # The fusions: how H^a (B × T × A, or None without audio), H^l (B × T × L, or None without text) and the style
-# (B × S) become the decoder's B × T × cfg.fused_dim input. None has parameters, so the choice adds no state.
+# (B × S) become the decoder's input: B × T × cfg.fused_dim, or for the tensor fusion the two factors of that
+# outer product, which the decoder's OuterProductLinear takes. None has parameters, so the choice adds no state.
+Fused = torch.Tensor | tuple[torch.Tensor, torch.Tensor]
 
 
 class TensorFusion(nn.Module):
-    """The paper's outer product of the two branches, each with a constant one appended (eq. 2)."""
+    """The paper's outer product of the two branches, each with a constant one appended (eq. 2), handed on as its
+    two factors: the decoder's first layer (``OuterProductLinear``) needs the product only through its weights."""
 
-    def forward(self, audio: torch.Tensor, text: torch.Tensor, style: torch.Tensor) -> torch.Tensor:
-        return tensor_fusion(audio, text)  # B × T × (A+1)(L+1)
+    def forward(self, audio: torch.Tensor, text: torch.Tensor, style: torch.Tensor) -> Fused:
+        return with_one(audio), with_one(text)  # B × T × (A+1), B × T × (L+1)
+
+
+class OuterProductLinear(nn.Linear):
+    """``nn.Linear`` over the flattened outer product a ⊗ t of its input pair (B × T × I, B × T × J).
+
+    The weight and bias are those of the ``nn.Linear(I·J, O)`` it stands for (same names, shapes and
+    initialisation), so every saved model loads unchanged. Which formula runs is a measured choice per engine
+    (benchmarks/model_stage.py): the ONNX export (serving) contracts without the product, which ONNX Runtime runs
+    faster; torch forms it, because one big GEMM is what torch runs fastest, in training above all (forward and
+    backward). tests/test_model.py checks that the two agree to 1e-5.
+    """
+
+    def __init__(self, left: int, right: int, out: int) -> None:
+        super().__init__(left * right, out)
+        self.left, self.right = left, right  # I and J
+        # False exports the outer product instead (the graph before the contraction), for benchmarks/model_stage.py.
+        self.contract_in_export = True
+
+    def forward(self, factors: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:  # type: ignore[override]
+        a, t = factors  # B × T × I, B × T × J
+        if self.contract_in_export and torch.onnx.is_in_onnx_export():
+            weight = self.weight.view(self.out_features, self.left, self.right)  # O × I × J
+            return contracted_outer_linear(a, t, weight, self.bias)  # B × T × O
+        return F.linear(outer_product(a, t), self.weight, self.bias)  # B × T × I·J → B × T × O
 
 
 class ConcatFusion(nn.Module):
@@ -273,6 +308,26 @@ def make_fusion(cfg: ModelConfig) -> nn.Module:
     if cfg.modalities == "text":
         return TextOnly()
     return TensorFusion() if cfg.fusion == "tensor" else ConcatFusion()
+
+
+class Decoder(nn.Module):
+    """FC 128, two bidirectional LSTMs of 128, FC to the output space (eq. 3)."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        if cfg.modalities == "audio+text" and cfg.fusion == "tensor":
+            self.fc_in: nn.Linear = OuterProductLinear(cfg.audio_dim + 1, cfg.text_dim_out + 1, cfg.decoder_dim)
+        else:
+            self.fc_in = nn.Linear(cfg.fused_dim, cfg.decoder_dim)
+        sizes = [cfg.decoder_dim] + [2 * cfg.decoder_lstm_hidden] * (cfg.decoder_lstm_layers - 1)
+        self.lstms = nn.ModuleList(BiLSTM(s, cfg.decoder_lstm_hidden) for s in sizes)
+        self.fc_out = nn.Linear(2 * cfg.decoder_lstm_hidden, cfg.output_dim)
+
+    def forward(self, fused: Fused, lengths: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        h = self.fc_in(fused)  # B × T × F (for the tensor fusion, its two factors) → B × T × decoder_dim
+        for lstm in self.lstms:
+            h = lstm(h, lengths)  # B × T × 2·decoder_lstm_hidden
+        return self.fc_out(h) * mask.unsqueeze(-1)  # B × T × O
 
 
 class JointAudioTextModel(nn.Module):
@@ -309,7 +364,7 @@ class JointAudioTextModel(nn.Module):
             h_audio = self.audio_encoder(norm, style, mask)  # B × T × A
         if self.text_encoder is not None:
             h_text = self.text_encoder(text, mask) * text_present.view(-1, 1, 1)  # B × T × L
-        fused = self.fusion(h_audio, h_text, style)  # B × T × F
+        fused = self.fusion(h_audio, h_text, style)  # B × T × F, or the tensor fusion's two factors
         return self.decoder(fused, lengths, mask)  # B × T × O
 
     def set_mel_statistics(self, mean: torch.Tensor, std: torch.Tensor) -> None:

@@ -31,7 +31,12 @@ def example_inputs(model: JointAudioTextModel, batch: int = 2, frames: int = 50)
 def export_onnx(model_dir: str | Path, out: str | Path | None = None) -> Path:
     """Write ``model.onnx`` beside the weights (or to ``out``) and return its path."""
     model, _ = load_model_dir(model_dir)
-    path = Path(out) if out else Path(model_dir) / ONNX_FILE
+    return export_model(model, Path(out) if out else Path(model_dir) / ONNX_FILE)
+
+
+def export_model(model: JointAudioTextModel, path: Path, contract_fusion: bool = True) -> Path:
+    """Export a loaded model to ``path``; ``contract_fusion=False`` keeps the tensor fusion's outer product in the
+    graph (the graph before ``OuterProductLinear`` contracted it; benchmarks/model_stage.py compares the two)."""
     dynamic = {
         "mel": {0: "batch", 1: "frames"},
         "text": {0: "batch", 1: "frames"},
@@ -40,19 +45,27 @@ def export_onnx(model_dir: str | Path, out: str | Path | None = None) -> Path:
         "text_present": {0: "batch"},
         "output": {0: "batch", 1: "frames"},
     }
-    with warnings.catch_warnings(), torch.no_grad():
-        # The TorchScript exporter handles LSTMs with dynamic lengths; its deprecation notice is noise here.
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            model,
-            example_inputs(model),
-            str(path),
-            input_names=INPUT_NAMES,
-            output_names=OUTPUT_NAMES,
-            dynamic_axes=dynamic,
-            opset_version=17,
-            dynamo=False,
-        )
+    fc_in = model.decoder.fc_in
+    contract = getattr(fc_in, "contract_in_export", None)
+    if contract is not None:
+        fc_in.contract_in_export = contract_fusion
+    try:
+        with warnings.catch_warnings(), torch.no_grad():
+            # The TorchScript exporter handles LSTMs with dynamic lengths; its deprecation notice is noise here.
+            warnings.simplefilter("ignore")
+            torch.onnx.export(
+                model,
+                example_inputs(model),
+                str(path),
+                input_names=INPUT_NAMES,
+                output_names=OUTPUT_NAMES,
+                dynamic_axes=dynamic,
+                opset_version=17,
+                dynamo=False,
+            )
+    finally:
+        if contract is not None:
+            fc_in.contract_in_export = contract
     return path
 
 
