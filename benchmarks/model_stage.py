@@ -24,6 +24,7 @@ import statistics
 import sys
 import tempfile
 import time
+import warnings
 from collections import defaultdict
 from pathlib import Path
 
@@ -57,19 +58,89 @@ def inputs(cfg, frames: int) -> tuple[np.ndarray, ...]:
 
 
 def macs_per_frame(cfg) -> dict[str, int]:
-    """Multiply-adds per frame of each part (the weights' sizes; LSTMs: input and recurrent GEMMs, four gates)."""
+    """Multiply-adds per frame of each part of PARTS (the weights' sizes; LSTMs: input and recurrent GEMMs, four
+    gates; the fc_in of the tensor fusion as the plain FC over the outer product, which the contraction matches)."""
     lstm = lambda inp, hid: 4 * hid * (inp + hid)  # noqa: E731
-    convs = len(cfg.conv_dilations) * cfg.conv_channels * cfg.conv_channels * cfg.conv_kernel
     sizes = [cfg.decoder_dim] + [2 * cfg.decoder_lstm_hidden] * (cfg.decoder_lstm_layers - 1)
+    text = (
+        cfg.text_dim * cfg.text_hidden + cfg.text_hidden * cfg.text_dim_out + lstm(cfg.text_dim_out, cfg.text_dim_out)
+    )
+    audio_fc = (cfg.n_mels * cfg.conv_channels if cfg.n_mels != cfg.conv_channels else 0) + (
+        cfg.conv_channels + cfg.n_styles
+    ) * cfg.audio_dim
     return {
-        "fc_in": cfg.fused_dim * cfg.decoder_dim,
-        "decoder_lstms": sum(2 * lstm(s, cfg.decoder_lstm_hidden) for s in sizes),
-        "text_encoder": cfg.text_dim * cfg.text_hidden
-        + cfg.text_hidden * cfg.text_dim_out
-        + lstm(cfg.text_dim_out, cfg.text_dim_out),
-        "audio_encoder": convs + (cfg.conv_channels + cfg.n_styles) * cfg.audio_dim,
-        "fc_out": 2 * cfg.decoder_lstm_hidden * cfg.output_dim,
+        "fusion and decoder FC (fc_in)": cfg.fused_dim * cfg.decoder_dim,
+        "decoder BiLSTMs": sum(2 * lstm(s, cfg.decoder_lstm_hidden) for s in sizes),
+        "text encoder (FCs, LSTM)": text if cfg.modalities != "audio" else 0,
+        "audio convolutions": len(cfg.conv_dilations) * cfg.conv_channels**2 * cfg.conv_kernel
+        if cfg.modalities != "text"
+        else 0,
+        "audio FC": audio_fc if cfg.modalities != "text" else 0,
+        "decoder output FC": 2 * cfg.decoder_lstm_hidden * cfg.output_dim,
     }
+
+
+def fc_in_orders(weight, bias) -> dict:
+    """The decoder's first FC on the tensor fusion's factors (B × T × I, B × T × J), in each order tried; weight is
+    O × I × J. Torch modules, so that each exports to its own ONNX graph."""
+    import torch
+
+    from speechmesh.model import contracted_outer_linear, outer_product
+
+    o, i, j = weight.shape
+
+    class Order(torch.nn.Module):
+        def __init__(self, fn) -> None:
+            super().__init__()
+            self.fn = fn
+
+        def forward(self, a: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            return self.fn(a, t)
+
+    def text_first(a: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        u = (t @ weight.reshape(o * i, j).T).unflatten(-1, (o, i))  # B × T × O × I
+        return (u @ a.unsqueeze(-1)).squeeze(-1) + bias
+
+    def audio_first_mul_sum(a: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        v = (a @ weight.transpose(0, 1).reshape(i, o * j)).unflatten(-1, (o, j))  # B × T × O × J
+        return (v * t.unsqueeze(-2)).sum(-1) + bias
+
+    return {
+        "outer product, then GEMM": Order(
+            lambda a, t: torch.nn.functional.linear(outer_product(a, t), weight.flatten(1), bias)
+        ),
+        "audio side first, batched dot (served)": Order(lambda a, t: contracted_outer_linear(a, t, weight, bias)),
+        "audio side first, multiply and sum": Order(audio_first_mul_sum),
+        "text side first, batched dot": Order(text_first),
+    }
+
+
+def time_orders(model, frames: int, rounds: int, tmp: Path) -> list[dict]:
+    """Median thread-CPU ms of the decoder's first FC alone in each order, ONNX Runtime and torch, one thread."""
+    import onnxruntime as ort
+    import torch
+
+    fc_in = model.decoder.fc_in
+    with torch.no_grad():
+        weight = fc_in.weight.detach().view(fc_in.out_features, fc_in.left, fc_in.right)  # O × I × J
+        orders = fc_in_orders(weight, fc_in.bias.detach())  # constants of each exported graph
+        rng = np.random.default_rng(0)
+        a = torch.from_numpy(rng.standard_normal((1, frames, fc_in.left)).astype(np.float32))
+        t = torch.from_numpy(rng.standard_normal((1, frames, fc_in.right)).astype(np.float32))
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = opts.inter_op_num_threads = 1
+        engines = {}
+        for k, (name, module) in enumerate(orders.items()):
+            path = tmp / f"order{k}.onnx"
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                torch.onnx.export(module, (a, t), str(path), input_names=["a", "t"], opset_version=17, dynamo=False,
+                                  dynamic_axes={"a": {0: "batch", 1: "frames"}, "t": {0: "batch", 1: "frames"}})  # fmt: skip
+            session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+            engines[("onnx", name)] = lambda a, t, s=session: s.run(None, {"a": a.numpy(), "t": t.numpy()})
+            engines[("torch", name)] = module
+        timed = time_engines(engines, (a, t), rounds)
+    return [{"engine": e, "order": n, "frames": frames, "cpu_ms": round(v["cpu_ms"], 2)} for (e, n), v in timed.items()]
 
 
 def time_engines(engines: dict, feeds: tuple, rounds: int) -> dict[str, dict[str, float]]:
@@ -123,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     import onnxruntime as ort
     import torch
 
+    from speechmesh.model import OuterProductLinear
     from speechmesh.modeldir import load_model_dir
     from speechmesh.onnx_export import OnnxRunner, export_model, export_onnx
 
@@ -158,10 +230,12 @@ def main(argv: list[str] | None = None) -> int:
                     "ms_per_audio_s": round(t["wall_ms"] / audio_s, 3),
                     "cpu_ms_per_audio_s": round(t["cpu_ms"] / audio_s, 3),
                 })  # fmt: skip
-        longest = inputs(cfg, round(max(args.seconds) * card.fps))
-        parts = profile(served_path, longest, runs=5)
+        longest = round(max(args.seconds) * card.fps)
+        macs = macs_per_frame(cfg)
+        parts = profile(served_path, inputs(cfg, longest), runs=5)
+        contracted = isinstance(model.decoder.fc_in, OuterProductLinear)  # only the tensor fusion has orders to try
+        orders = time_orders(model, longest, args.rounds, Path(tmp)) if contracted else []
 
-    macs = macs_per_frame(cfg)
     mflop_per_audio_s = 2 * sum(macs.values()) * card.fps / 1e6
     served = [c for c in clips if c["engine"] == "onnx_contracted"]
     best = min(c["cpu_ms_per_audio_s"] for c in served)
@@ -176,7 +250,11 @@ def main(argv: list[str] | None = None) -> int:
         "clips": clips,
         "max_abs_difference_to_torch": {k: float(f"{v:.2g}") for k, v in parity.items()},
         "profile_ms_per_call": {k: round(v, 2) for k, v in parts.items()},
+        "profile_share": {k: round(v / sum(parts.values()), 3) for k, v in parts.items()},
+        # each part's multiply-adds × 2 over its kernel time in the profile
+        "profile_gflops": {k: round(2 * macs.get(k, 0) * longest / v / 1e6, 1) for k, v in parts.items()},
         "profile_seconds": max(args.seconds),
+        "fc_in_orders": orders,
         "macs_per_frame": macs,
         "mflop_per_audio_s": round(mflop_per_audio_s, 1),
         # what one core must sustain to meet the target, and what the served graph sustained here (CPU time)
@@ -220,33 +298,37 @@ def section(r: dict, note: str) -> str:
         f"{c['cpu_ms_per_audio_s']:.2f} ms | {c['ms']:.1f} ms |"
         for c in r["clips"]
     )
-    total = sum(r["profile_ms_per_call"].values())
-    parts = "\n".join(f"| {part} | {ms:.2f} ms | {ms / total:.0%} |" for part, ms in r["profile_ms_per_call"].items())
+    parts = "\n".join(
+        f"| {part} | {ms:.2f} ms | {r['profile_share'][part]:.0%} | {r['profile_gflops'][part] or ''} |"
+        for part, ms in r["profile_ms_per_call"].items()
+    )
+    cpu = {(o["engine"], o["order"]): o["cpu_ms"] for o in r["fc_in_orders"]}
+    names = list(dict.fromkeys(o["order"] for o in r["fc_in_orders"]))
+    orders = "\n".join(f"| {n} | {cpu['onnx', n]:.2f} ms | {cpu['torch', n]:.2f} ms |" for n in names)
     diff = r["max_abs_difference_to_torch"]
     return f"""## {TITLE}
 
-The network alone (no preprocessing), batch 1, on clips of random features of the right shape, median of
-{r["rounds"]} interleaved rounds; model `{r["model"]}`, ONNX Runtime {r["onnxruntime"]}, torch {r["torch"]}.
-"CPU" is the calling thread's CPU time, which a loaded machine inflates less than wall time. The served graph
-contracts the decoder's first FC with the two factors of the tensor fusion instead of forming their 8385-wide
-outer product (`model.OuterProductLinear`); both graphs give torch's outputs (largest difference
-{diff["onnx_outer_product"]:.1e} and {diff["onnx_contracted"]:.1e}). Target: ≤ {r["target_ms_per_audio_s"]} ms per
-audio second. Machine: {r["machine"]}. Command: `{r["command"]}`; {note}.
+The network alone (no preprocessing), batch 1, on clips of random features of the right shape, median of {r["rounds"]} interleaved rounds; model `{r["model"]}`, ONNX Runtime {r["onnxruntime"]}, torch {r["torch"]}. "CPU" is the calling thread's CPU time, which a loaded machine inflates less than wall time. The served graph contracts the decoder's first FC with the two factors of the tensor fusion instead of forming their 8385-wide outer product (`model.OuterProductLinear`); both graphs give torch's outputs (largest difference {diff["onnx_outer_product"]:.1e} and {diff["onnx_contracted"]:.1e}). Target: ≤ {r["target_ms_per_audio_s"]} ms per audio second. Machine: {r["machine"]}. Command: `{r["command"]}`; {note}.
 
 | clip | engine | ms per audio s | CPU ms per audio s | ms per clip |
 | --- | --- | ---: | ---: | ---: |
 {rows}
 
-Where the served graph's time goes on the {r["profile_seconds"]:g} s clip (ONNX Runtime's profile, kernel time per
-call):
+Where the served graph's time goes on the {r["profile_seconds"]:g} s clip (ONNX Runtime's profile, kernel time per call; GFLOP/s: the part's multiply-adds × 2 over that time):
 
-| part | ms per call | share |
-| --- | ---: | ---: |
+| part | ms per call | share | GFLOP/s |
+| --- | ---: | ---: | ---: |
 {parts}
 
-The network needs {r["mflop_per_audio_s"]} MFLOP per audio second (multiply-adds × 2, from the weights'
-sizes), so the target asks one core for {r["gflops_needed_for_target"]} GFLOP/s sustained; the served graph
-reached {r["gflops_achieved"]} GFLOP/s here.
+The decoder's first FC alone on the same clip's factors, in each order (CPU ms per call; the FLOPs are the same in every order, only the intermediates differ: the outer product and the audio side first leave about 8400 numbers per frame, the text side first 16512):
+
+| order | ONNX Runtime | torch |
+| --- | ---: | ---: |
+{orders}
+
+The network needs {r["mflop_per_audio_s"]} MFLOP per audio second (multiply-adds × 2, from the weights' sizes), so the target asks one core for {r["gflops_needed_for_target"]} GFLOP/s sustained; the served graph reached {r["gflops_achieved"]} GFLOP/s here (CPU time). Its two big parts, the fc_in GEMM and the LSTMs, are dense fp32 arithmetic that no reordering shrinks; on an unloaded core of this machine (an AVX2 EPYC of the first Zen generation, two 128-bit FMA units: 16 FLOP per cycle) they ran at about 30 GFLOP/s, near its peak, so the target needs a core with wider vectors (AVX-512) rather than a different graph.
+
+Tried and kept: the contraction (served graph only; torch keeps the outer product, its fastest order, forward and backward, so training is not slowed). Tried and not kept: one bidirectional ONNX LSTM node instead of two one-way ones costs the same as the two (ONNX Runtime runs the directions one after the other on one thread), and the reverse gathers around the backward LSTMs (counted with the BiLSTMs above) take about 1% of the time, too little to be worth a hand-written export of the LSTM with sequence lengths; the export already gives ONNX Runtime's fused LSTM kernel (five LSTM nodes, no loop; `tests/test_model.py` checks it); ONNX Runtime's default graph optimisation is already the highest level (the convolutions arrive fused with their activation); the mel normalisation cannot fold into the first convolution, whose residual adds the normalised input, and costs next to nothing; splitting the contraction's GEMM into 2 to 16 blocks of outputs (to keep its intermediate in cache) gained nothing.
 """
 
 
