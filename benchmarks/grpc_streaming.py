@@ -6,7 +6,9 @@ For N concurrent streams (real clips of ../shared/speech, looped, 20 ms PCM16 ch
 * per-frame latency: from the moment a frame could be final (its own audio and the lookahead were sent) to its
   arrival, p50 / p99, i.e. the compute and queueing on top of the lookahead;
 * whether the streams kept up: p99 per-frame latency under 250 ms and every status within 1 s of the end;
-* the server's CPU (user + system seconds per second, from /proc), on a 2-core machine.
+* the server's CPU (user + system seconds per second, from /proc), on a 2-core machine, and per second of audio
+  streamed (CPU milliseconds per stream-second: what a stream costs, less sensitive to other load than latency);
+* the model windows each stream ran per second of audio.
 
     .venv/bin/python benchmarks/grpc_streaming.py --streams 1 4 8 16 24 --write docs/benchmarks.md
 
@@ -93,6 +95,21 @@ async def one_stream(stub, audio: np.ndarray, lookahead: float, backend: int) ->
             "windows": status.windows}  # fmt: skip
 
 
+def thread_cpu(pid: int) -> dict[str, float]:
+    """CPU seconds per thread of a process, by name (threads of one name summed), from /proc/PID/task."""
+    out: dict[str, float] = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            text = (task / "stat").read_text()
+        except OSError:  # the thread ended meanwhile
+            continue
+        # the event loop runs on the main thread; Python's own threads (the window batcher) are all "python"
+        name = "event loop" if task.name == str(pid) else text[text.index("(") + 1 : text.rfind(")")]
+        fields = text[text.rfind(")") + 2 :].split()
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return out
+
+
 async def run_level(address: str, n: int, seconds: float, lookahead: float, backend: int) -> list[dict]:
     async with grpc.aio.insecure_channel(address) as channel:
         stub = pb2_grpc.AnimatorStub(channel)
@@ -110,6 +127,7 @@ def main() -> None:
     ap.add_argument("--lookahead", type=float, default=0.3)
     ap.add_argument("--backend", choices=["model", "procedural"], default="model")
     ap.add_argument("--model-dir", default=None)
+    ap.add_argument("--threads", action="store_true", help="also print the server's CPU per thread name")
     ap.add_argument(
         "--write",
         type=Path,
@@ -134,9 +152,15 @@ def main() -> None:
         before = machine()
         levels = []
         for n in args.streams:
-            c0, t0 = cpu_seconds(server.pid), time.monotonic()
+            c0, t0, th0 = cpu_seconds(server.pid), time.monotonic(), thread_cpu(server.pid)
             results = asyncio.run(run_level(address, n, args.seconds, args.lookahead, backend))
-            cpu = (cpu_seconds(server.pid) - c0) / (time.monotonic() - t0)
+            used = cpu_seconds(server.pid) - c0
+            if args.threads:  # where the server's CPU went: the event loop, the window batcher, gRPC's own threads
+                th1 = thread_cpu(server.pid)
+                spent = sorted(((v - th0.get(k, 0.0), k) for k, v in th1.items()), reverse=True)
+                print(f"# {n} streams, CPU ms per stream-second by thread: "
+                      + ", ".join(f"{k} {1e3 * v / (n * args.seconds):.1f}" for v, k in spent if v > 0))  # fmt: skip
+            cpu = used / (time.monotonic() - t0)
             firsts = np.array([r["first"] for r in results])
             lat = np.concatenate([r["lat"] for r in results])
             # the latency beyond the lookahead: frame latency measures from the moment the frame's audio and
@@ -146,7 +170,11 @@ def main() -> None:
             levels.append({"streams": n, "first_frame_p50_ms": round(1e3 * float(np.median(firsts))),
                            "first_frame_max_ms": round(1e3 * float(firsts.max())), "frame_p50_ms": round(1e3 * p50),
                            "frame_p99_ms": round(1e3 * p99), "end_to_status_max_ms": round(1e3 * tail),
-                           "server_cores": round(cpu, 2), "kept_up": bool(p99 < KEEP_UP_P99 and tail < 1.0)})  # fmt: skip
+                           "server_cores": round(cpu, 2),
+                           # CPU per second of audio streamed: less sensitive to other load than latency is
+                           "server_cpu_ms_per_stream_s": round(1e3 * used / (n * args.seconds), 1),
+                           "windows_per_stream_s": round(sum(r["windows"] for r in results) / (n * args.seconds), 1),
+                           "kept_up": bool(p99 < KEEP_UP_P99 and tail < 1.0)})  # fmt: skip
             print(row(levels[-1]), flush=True)
         report = {"backend": args.backend, "model_dir": args.model_dir or "the bundled default model",
                   "lookahead_s": args.lookahead, "audio_s_per_stream": args.seconds, "chunk_ms": round(CHUNK_S * 1e3),
@@ -165,6 +193,7 @@ def main() -> None:
 def row(x: dict) -> str:
     return (f"| {x['streams']} | {x['first_frame_p50_ms']} / {x['first_frame_max_ms']} | {x['frame_p50_ms']} / "
             f"{x['frame_p99_ms']} | {x['end_to_status_max_ms']} | {x['server_cores']:.2f} | "
+            f"{x['server_cpu_ms_per_stream_s']:.1f} | {x['windows_per_stream_s']:.1f} | "
             f"{'yes' if x['kept_up'] else 'no'} |")  # fmt: skip
 
 
@@ -183,8 +212,8 @@ def render(r: dict) -> str:
         f"frame latency < {r['keep_up_p99_ms']} ms and every status within {r['keep_up_status_ms']} ms of EndOfStream.",
         "",
         "| streams | first frame p50 / max (ms) | frame latency p50 / p99 (ms) | end→status max (ms) | "
-        "server CPU (cores) | kept up |",
-        "|---|---|---|---|---|---|",
+        "server CPU (cores) | server CPU per stream-second (ms) | windows per stream-second | kept up |",
+        "|---|---|---|---|---|---|---|---|",
         *(row(x) for x in r["levels"]),
         "",
         "The first frame needs its own 40 ms of audio and the lookahead before it can be final, so its latency is "

@@ -10,7 +10,8 @@ LSTMs start from zero state), the loudness gain (offline: measured over the whol
 far) and word vectors (contextual: embedded with the words known so far). docs/streaming.md gives the numbers.
 
 The front end is incremental and exact: the 10 ms STFT frames, their mel power and the per-frame pooling are those
-of ``audio.mel_features`` (tests compare them), computed once per piece of audio, so a window costs only the model.
+of ``audio.mel_features`` (tests compare them), each computed once, when the first window that reads it runs (one
+FFT call per window rather than per chunk), so a window costs little beyond the model.
 Word vectors are computed once per list of known words, not per window.
 
 Everything here is single-threaded state without I/O; the gRPC server drives it and runs the model.
@@ -166,17 +167,27 @@ class StreamingMel:
         return self.samples.n / SAMPLE_RATE
 
     def push(self, samples: np.ndarray, last: bool = False) -> None:
+        """Take samples; their STFT waits until a window reads the mel (``frames``), so a window's worth of fine
+        frames costs one FFT call rather than one per 20 ms chunk."""
         self.samples.extend(samples)
         self.ended = self.ended or last
+
+    def _fine_target(self) -> int:
+        """The fine frames whose samples have all arrived (all of them once ended)."""
+        n = self.samples.n
+        # frame j reads padded[160 j : 160 j + 1024], padded = 512 zeros + samples (+ 512 zeros once ended)
+        if self.ended:
+            return 1 + n // FINE_HOP
+        return max(0, (n - N_FFT // 2) // FINE_HOP + 1) if n >= N_FFT // 2 else 0
+
+    def update(self) -> None:
+        """Compute the fine frames and loudness blocks that arrived since the last window (``gain`` and ``frames``
+        call it; a caller may call it first on another thread, for a large chunk)."""
         n_blocks = self.samples.n // BLOCK
         if n_blocks > self._blocks.n:
             x = self.samples.view[self._blocks.n * BLOCK : n_blocks * BLOCK].astype(np.float64)
             self._blocks.extend((x.reshape(-1, BLOCK) ** 2).mean(axis=1))
-        n = self.samples.n
-        # frame j reads padded[160 j : 160 j + 1024], padded = 512 zeros + samples (+ 512 zeros once ended)
-        total = (
-            1 + n // FINE_HOP if self.ended else (max(0, (n - N_FFT // 2) // FINE_HOP + 1) if n >= N_FFT // 2 else 0)
-        )
+        total = self._fine_target()
         if total > self.fine.n:
             self._compute(self.fine.n, total)
 
@@ -193,24 +204,44 @@ class StreamingMel:
         self.fine.extend((spec.astype(np.float64) ** 2) @ self._basis.T)
 
     def gain(self) -> float:
+        self.update()
         if self._blocks.n:
             return gain_from_block_powers(self._blocks.view)
         x = self.samples.view.astype(np.float64)
         return gain_from_block_powers(np.array([(x**2).mean()])) if len(x) else 1.0
 
     def complete_frames(self, fps: float) -> int:
-        """Frames whose pooled mel will not change as more audio arrives (all of them once ended)."""
+        """Frames whose pooled mel will not change as more audio arrives (all of them once ended); arithmetic on
+        the sample count, so calling it on every chunk costs no FFT."""
         if self.ended:
             return frame_count(self.duration, fps) if self.samples.n else 0
-        if self.fine.n == 0:
+        n_fine = self._fine_target()
+        if n_fine == 0:
             return 0
-        edge = min((self.fine.n - 0.5) * HOP_S, self.duration)  # the fine frames cover up to here
+        edge = min((n_fine - 0.5) * HOP_S, self.duration)  # the fine frames cover up to here
         return max(0, int(math.floor(edge * fps + 1e-9)))
 
+    # pooled mel power (gain 1) of the complete frames so far: a window re-reads its left context, and a complete
+    # frame's pooling never changes, so each frame is pooled once (created on first use, keyed by the fps)
+    _pool: tuple[float, _Growing] | None = None
+
+    def _pooled(self, a: int, b: int, fps: float) -> np.ndarray:
+        self.update()
+        complete = self.complete_frames(fps)
+        if not 0 <= a <= b <= complete:
+            raise ValueError(f"frames [{a}, {b}) asked for; only [0, {complete}) are complete")
+        if self._pool is None or self._pool[0] != fps:
+            self._pool = (fps, _Growing((self.fine.data.shape[1],), np.float64))
+        cache = self._pool[1]
+        if b > cache.n:
+            cache.extend(pool_fine_frames(self.fine.view, self.duration, fps, cache.n, complete))
+        return cache.view[a:b]
+
     def frames(self, a: int, b: int, fps: float, gain: float | None = None) -> np.ndarray:
-        """dB mel of animation frames [a, b), as mel_features' (b − a) rows, with ``gain`` (default: so far)."""
+        """dB mel of complete animation frames [a, b), as mel_features' (b − a) rows, with ``gain`` (default: the
+        audio's so far)."""
         gain = self.gain() if gain is None else gain
-        pooled = pool_fine_frames(self.fine.view, self.duration, fps, a, b)
+        pooled = self._pooled(a, b, fps)
         return (10.0 * np.log10(np.maximum(DB_AMIN, pooled * (gain * gain)))).astype(np.float32)
 
 
@@ -266,6 +297,8 @@ class WordTrack:
     def phones(self) -> list[Phone]:
         """Each word's dictionary (or guessed) phones shared over its span; no audio alignment, so no latency."""
         key = tuple(self.words)
+        if not key:  # no words, no phones (and no pronunciation dictionary to load)
+            return []
         if self._phones is None or self._phones[0] != key:
             self._phones = (key, dictionary_phones(list(key)))
         return self._phones[1]
@@ -350,8 +383,14 @@ class Window:
 class StreamParams:
     fps: float
     lookahead: float  # seconds of audio a frame needs after it before it is final
-    left_context: float = 1.0  # seconds before the first new frame that a window re-reads
-    min_hop: float = 0.08  # seconds of new final frames before another window runs (the first runs at once)
+    # seconds before the first new frame that a window re-reads: the model's convolutions reach 15 frames (0.6 s
+    # at 25 fps) each way, so from 0.6 s on the first new frame's audio features are exact and only the forward
+    # LSTMs' zero start differs; a longer context changed the streamed-vs-offline mean by < 0.001 (docs/streaming.md)
+    left_context: float = 0.6
+    # seconds of new final frames before another window runs (the first runs at once); a window costs its left
+    # context and lookahead again whatever it emits, so this sets the model cost: 0.16 s at 25 fps is 4 frames
+    # per window, about 6 windows a second instead of 12 at 0.08 s, for up to 0.12 s more frame latency
+    min_hop: float = 0.16
     max_seconds: float = 120.0
 
 
@@ -390,13 +429,18 @@ class StreamState:
         by_lookahead = int(math.floor((self.mel.duration - self.p.lookahead) * self.p.fps + 1e-9))
         return max(0, min(complete, by_lookahead))
 
+    def due(self) -> bool:
+        """Whether a window would run now: enough new final frames (see ``min_hop``), or the first, or the end.
+        Cheap (no FFT), so the server asks it on every chunk and wakes the stream only when it says yes."""
+        new = self.final_frames() - self.emitted
+        return new > 0 and (self.emitted == 0 or self.mel.ended or new >= self.p.min_hop * self.p.fps - 1e-9)
+
     def next_window(self) -> Window | None:
-        """The next window to run, or None when too few new frames are final (see ``min_hop``)."""
+        """The next window to run, or None when too few new frames are final (see ``due``)."""
         fps = self.p.fps
-        ready = self.final_frames()
-        new = ready - self.emitted
-        if new <= 0 or (self.emitted > 0 and not self.mel.ended and new < self.p.min_hop * fps - 1e-9):
+        if not self.due():
             return None
+        ready = self.final_frames()
         start = max(0, self.emitted - int(round(self.p.left_context * fps)))
         stop = self.mel.complete_frames(fps)
         win = Window(start, self.emitted, ready, stop)

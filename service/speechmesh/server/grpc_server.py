@@ -179,12 +179,17 @@ class WindowBatcher:
         self._thread = threading.Thread(target=self._loop, name="speechmesh-stream-model", daemon=True)
         self._thread.start()
 
-    def submit(self, features: ClipFeatures, style: np.ndarray) -> Future:
+    def submit(self, features: ClipFeatures, style: np.ndarray, first: bool = False) -> Future:
+        """Queue a window; a stream's ``first`` goes ahead of the queue (its latency is the first-frame latency,
+        while a later window's wait only makes the next one cover more frames)."""
         job = _WindowJob(features, style)
         with self._cond:
             if self._stopping:
                 raise PoolClosedError("the server is shutting down; open the stream again (to another instance).")
-            self._queue.append(job)
+            if first:
+                self._queue.appendleft(job)
+            else:
+                self._queue.append(job)
             self._cond.notify()
         return job.future
 
@@ -246,6 +251,7 @@ class _Stream:
     text: str | None
     notes: list[str] = field(default_factory=list)
     bilabials_closed: int = 0  # over the frames sent (each window counts the closures of the frames it emits)
+    pushing: bool = False  # a large chunk's STFT is running on a thread: no window until it is done
 
 
 class AnimatorServicer(pb2_grpc.AnimatorServicer):
@@ -404,7 +410,7 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
             names = list(card.basis_names) if card.output_space == "weights" else []
             track = WordTrack(fps, card.text_model, card.config.text_dim - card.config.phone_dim,
                               phone_features=card.config.phone_dim > 0)  # fmt: skip
-            params = StreamParams(fps, lookahead, left_context=1.0, min_hop=0.08, max_seconds=max_seconds)
+            params = StreamParams(fps, lookahead, max_seconds=max_seconds)  # the defaults are the model's
         else:
             from ..face.arkit import ARKIT_BLENDSHAPES
 
@@ -443,6 +449,7 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
         progress = asyncio.Event()
         clock = {"first_audio": None, "compute": 0.0}
         reader = asyncio.ensure_future(self._read(messages, st, progress, clock))
+        reader.add_done_callback(lambda _: progress.set())  # its end or error wakes the loop below
         first_frame_latency = None
         forward = None
         if self.settings.livelink_forward and st.content == "weights":
@@ -454,15 +461,15 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
                     raise reader.exception()  # type: ignore[misc]
                 await self._refresh_vectors(state, clock)
                 t0 = time.perf_counter()
-                window = state.next_window()
+                window = None if st.pushing else state.next_window()
                 if window is None:
                     clock["compute"] += time.perf_counter() - t0
                     if state.mel.ended and state.emitted >= (state.total_frames or 0):
                         break
-                    progress.clear()
                     if not reader.done():
-                        await asyncio.wait({reader, asyncio.ensure_future(progress.wait())},
-                                           return_when=asyncio.FIRST_COMPLETED)  # fmt: skip
+                        # no await since next_window, so nothing the reader did since is missed
+                        progress.clear()
+                        await progress.wait()
                     elif not state.mel.ended:  # the client half-closed without EndOfStream
                         state.end(st.decoder.decode(b"", last=True))
                         st.notes.append("the client closed the stream without EndOfStream; treated as the end")
@@ -514,7 +521,11 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
                     clock["first_audio"] = time.monotonic()
                 samples = st.decoder.decode(message.audio.data)
                 if len(samples) > 16000 * 2:  # a large chunk (as fast as possible): its STFT off the event loop
-                    await asyncio.to_thread(state.push_audio, samples)
+                    st.pushing = True  # the stream runs no window meanwhile: one thread at a time in its state
+                    try:
+                        await asyncio.to_thread(_push_and_update, state, samples)
+                    finally:
+                        st.pushing = False
                 else:
                     state.push_audio(samples)
             elif kind == "words":
@@ -528,7 +539,8 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
             else:
                 raise StreamConfigError("an empty StreamAnimateRequest; set one of config, audio, words or end.")
             clock["compute"] += time.perf_counter() - t0
-            progress.set()
+            if kind != "audio" or state.due():  # wake the stream only when it has work: not on every 20 ms chunk
+                progress.set()
             if state.mel.ended:
                 return
 
@@ -548,7 +560,8 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
         if st.state.backend == "model":
             features = ClipFeatures(mel=window.mel, text=window.text, words=[], phones=[],
                                     text_present=window.text_present)  # type: ignore[arg-type]  # fmt: skip
-            output = await asyncio.wrap_future(self._batcher().submit(features, st.style))
+            job = self._batcher().submit(features, st.style, first=window.emit_from == 0)
+            output = await asyncio.wrap_future(job)
             card = self.pipeline.predictor.card
             space, names = card.output_space, list(card.basis_names)
         else:
@@ -587,6 +600,11 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
         for k, v in enumerate(np.asarray(values, np.float32)):
             batch.frames.add(index=first + k, time=(first + k) / fps, offsets=v.reshape(-1).tolist())
         return batch
+
+
+def _push_and_update(state: StreamState, samples: np.ndarray) -> None:
+    state.push_audio(samples)
+    state.mel.update()
 
 
 def _align(state: StreamState, text: str):
