@@ -123,6 +123,33 @@ def test_streaming_resampled_stereo_float32_matches_decode(tmp_path):
     assert np.abs(got - expected).mean() < 0.05  # dB; only the resampler's streaming edges differ
 
 
+def test_windows_run_every_hop_and_cover_the_stream_once():
+    """The first window runs as soon as a frame is final, then one per ``min_hop`` of new final frames (what sets
+    a stream's model cost), each re-reading ``left_context``; together they emit every frame once, in order."""
+    from speechmesh.streaming import StreamParams, StreamState
+
+    audio = decode_audio(GOFORWARD[0]).samples
+    params = StreamParams(25.0, 0.3)
+    state = StreamState(params, WordTrack(25.0, None, 0, vectors=False), "model")
+    windows = []
+    for i in range(0, len(audio), 320):  # 20 ms chunks
+        state.push_audio(audio[i : i + 320])
+        assert state.due() == (state.final_frames() - state.emitted >= (1 if not windows else 4))
+        if (win := state.next_window()) is not None:
+            windows.append(win)
+            state.accept(win, np.zeros((win.stop - win.start, 1), np.float32))
+    state.end(np.zeros(0, np.float32))
+    while (win := state.next_window()) is not None:
+        windows.append(win)
+        state.accept(win, np.zeros((win.stop - win.start, 1), np.float32))
+    assert windows[0].emit_from == 0 and windows[0].emit_to == 1  # the first frame at once
+    assert all(w.emit_to - w.emit_from == 4 for w in windows[1:-1])  # then 160 ms of frames per window
+    assert [w.emit_from for w in windows[1:]] == [w.emit_to for w in windows[:-1]]
+    assert windows[-1].emit_to == state.total_frames
+    assert all(w.start == max(0, w.emit_from - 15) for w in windows)  # 0.6 s of left context
+    assert all(w.mel.shape == (w.stop - w.start, 128) for w in windows)
+
+
 def test_word_track_equals_offline_text_features():
     words = [Word("go", 0.45, 0.8), Word("forward", 0.8, 1.5), Word("ten", 1.6, 1.9), Word("meters", 1.9, 2.6)]
     expected = text_frame_features(words, 70, 25.0)
