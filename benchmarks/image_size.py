@@ -72,9 +72,8 @@ def main() -> int:
     venv = measure(sorted(set(venv_files)))
     package = measure(sorted(p for p in (ROOT / "service" / "speechmesh").rglob("*")
                              if p.is_file() and "__pycache__" not in p.parts))  # fmt: skip
-    from speechmesh.text_onnx import ensure_text_onnx
-
     from speechmesh.text_features import resolve_text_model
+    from speechmesh.text_onnx import ensure_text_onnx
 
     text_graph = measure([ensure_text_onnx(resolve_text_model(None))])
     site = Path(md.distribution("numpy").locate_file("")).resolve()
