@@ -183,9 +183,22 @@ def test_graph_is_cached_by_content_and_written_once(tmp_path: Path, monkeypatch
     stamp = path.stat().st_mtime_ns
     assert text_onnx.ensure_text_onnx(folder) == path and path.stat().st_mtime_ns == stamp  # found, not rebuilt
 
-    config = json.loads((folder / "config.json").read_text())
+    original = (folder / "config.json").read_text()
+    config = json.loads(original)
     (folder / "config.json").write_text(json.dumps({**config, "layer_norm_eps": 1e-5}))
     assert text_onnx.text_onnx_path(folder) != path  # changed config: a new graph, never the stale one
+    (folder / "config.json").write_text(original)
+    assert text_onnx.text_onnx_path(folder) == path
+
+    weights = folder / "model.safetensors"
+    data = bytearray(weights.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # one byte in the middle, the file's size and times kept
+    stat = weights.stat()
+    weights.write_bytes(bytes(data))
+    os.utime(weights, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    assert text_onnx.text_onnx_path(folder) == path  # the key reads the head, the tail, the size and the time
+    weights.write_bytes(bytes(data))  # rewritten now: a new modification time
+    assert text_onnx.text_onnx_path(folder) != path  # retrained or replaced weights never reuse the stale graph
 
 
 def test_cli_builds_the_graph(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:

@@ -116,13 +116,27 @@ def onnx_builds(folder: str | Path) -> bool:
         return False
 
 
+_FINGERPRINT_BYTES = 1 << 20  # of the weights' head and tail that the cache key reads (hashing all 90 MB: 0.25 s)
+
+
+def _weights_fingerprint(path: Path) -> bytes:
+    """The weights file's size, modification time, and its first and last MiB: a retrained or replaced file changes
+    one of them, and reading two MiB keeps a cold start from hashing the whole file."""
+    stat = path.stat()
+    with open(path, "rb") as f:
+        head = f.read(_FINGERPRINT_BYTES)
+        f.seek(max(0, stat.st_size - _FINGERPRINT_BYTES))
+        tail = f.read(_FINGERPRINT_BYTES)
+    return f"{stat.st_size}:{stat.st_mtime_ns}:".encode() + hashlib.sha1(head + tail).digest()
+
+
 def text_onnx_path(folder: str | Path) -> Path:
-    """Where the folder's graph is cached: keyed by the builder version and the config's and weights' bytes."""
+    """Where the folder's graph is cached: keyed by the builder version, the config's bytes and the weights'
+    fingerprint."""
     folder = Path(folder)
     digest = hashlib.sha1(f"speechmesh-text-onnx-{GRAPH_VERSION}\n".encode())
-    for name in (CONFIG_FILE, WEIGHTS_FILE):
-        with open(folder / name, "rb") as f:
-            digest.update(hashlib.file_digest(f, "sha1").digest())
+    digest.update(hashlib.sha1((folder / CONFIG_FILE).read_bytes()).digest())
+    digest.update(_weights_fingerprint(folder / WEIGHTS_FILE))
     root = Path(os.environ.get("SPEECHMESH_CACHE", Path.home() / ".cache" / "speechmesh"))
     return root / "onnx" / f"text-{digest.hexdigest()[:16]}.onnx"
 
