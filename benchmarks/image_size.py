@@ -27,7 +27,7 @@ from runtime_requirements import RUNTIME_LOCK, normalize, parse_lock  # noqa: E4
 
 TITLE = "Size: measured on the virtualenv"
 RESULTS = "image_size"
-TARGET_MIB = 1200  # issue 17: the image's installed size at most 1.2 GB
+TARGET_MIB = 1144  # issue 17: the image's installed size at most 1.2 GB (1.2e9 bytes = 1144 MiB)
 MIB = 2**20
 
 

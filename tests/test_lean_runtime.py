@@ -8,6 +8,7 @@ an import that crept back in shows up here.
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -23,12 +24,32 @@ HEAVY = ("torch", "transformers", "librosa", "numba", "sentence_transformers")
 CLIP = SPEECH / "cmusphinx_goforward.wav"
 
 
+def runtime_distributions() -> set[str]:
+    """The distributions a serving install has: requirements-runtime.lock's pins, the two packages, the venv's own."""
+    names = {re.sub(r"[-_.]+", "-", line.split("==")[0]).lower()
+             for line in (REPO / "requirements-runtime.lock").read_text().splitlines()
+             if line and not line.startswith("#")}  # fmt: skip
+    return names | {"speechmesh", "speechmesh-client", "pip", "setuptools"}  # pip, setuptools: every venv has them
+
+
 def heavy_modules_after(code: str, tmp_path: Path) -> list[str]:
-    """Run ``code`` in a new interpreter; return the HEAVY modules it imported."""
-    probe = f"{code}\nimport json, sys\nprint(json.dumps(sorted(m for m in {HEAVY!r} if m in sys.modules)))\n"
+    """Run ``code`` in a new interpreter; return the HEAVY modules it imported, and fail on any imported module that
+    comes from a distribution a serving install (``make run``, the image) does not have."""
+    probe = (
+        f"{code}\nimport json, sys, importlib.metadata as md\n"
+        "owners = md.packages_distributions()\n"
+        "tops = sorted({m.split('.')[0] for m in sys.modules})\n"
+        "print(json.dumps({'heavy': sorted(m for m in %r if m in sys.modules),\n"
+        "                  'owners': {t: owners[t] for t in tops if t in owners}}))\n" % (HEAVY,)
+    )
     done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=tmp_path, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    found = json.loads(done.stdout.strip().splitlines()[-1])
+    have = runtime_distributions()
+    outside = {top: dists for top, dists in found["owners"].items()
+               if not any(re.sub(r"[-_.]+", "-", d).lower() in have for d in dists)}  # fmt: skip
+    assert not outside, f"imported from distributions that requirements-runtime.lock lacks: {outside}"
+    return found["heavy"]
 
 
 def test_animating_with_a_transcript_through_the_cli_needs_no_torch(tmp_path):

@@ -19,7 +19,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from skimage.measure import marching_cubes
 
 from . import sdf
 
@@ -444,6 +443,8 @@ def build_rig(g: HeadGeometry = GEOMETRY, skin_vertices: int = 11000, relax_iter
 
     ax, ay, az = _grid_axes()
     vol = _sample_field(ax, ay, az, g).astype(np.float32)
+    from skimage.measure import marching_cubes  # only to build the head anew (the training extra), never to serve it
+
     vi, faces, _, _ = marching_cubes(vol, level=0.0, allow_degenerate=False)
     verts = np.stack(
         [np.interp(vi[:, 0], np.arange(len(ax)), ax), np.interp(vi[:, 1], np.arange(len(ay)), ay),
