@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rest_common import ROOT, machine, results_note, write_section  # noqa: E402
+from rest_common import ROOT, machine, publish, results_note  # noqa: E402
 
 from speechmesh import alignment as A  # noqa: E402
 from speechmesh.audio import Audio, decode_audio  # noqa: E402
@@ -173,10 +173,7 @@ def main(argv: list[str] | None = None) -> int:
         "words_same_phones": {k: v[0] for k, v in words_same.items()},
         "words_other_variant": {k: v[1] for k, v in words_same.items()},
     }  # fmt: skip
-    section = render(report)
-    print(section)
-    if args.write:
-        write_section(args.write, TITLE, section, report, RESULTS)
+    publish(args.write, TITLE, render(report), report, RESULTS)
     return 0
 
 

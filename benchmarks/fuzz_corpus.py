@@ -20,7 +20,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rest_common import ROOT, machine, results_note, write_section  # noqa: E402
+from rest_common import ROOT, machine, publish, results_note  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "fuzz"))
 TITLE = "Fuzzing: corpus and executions"
@@ -82,10 +82,7 @@ def main() -> int:
             rows.append(run(harness, Path(tmp) / "corpora" / corpus, args.seconds, work))
             print(rows[-1], flush=True)
     report = {"seconds": args.seconds, "machine_start": before, "machine_end": machine(), "harnesses": rows}
-    section = render(report)
-    print(section)
-    if args.write:
-        write_section(args.write, TITLE, section, report, RESULTS)
+    publish(args.write, TITLE, render(report), report, RESULTS)
     return 0
 
 

@@ -20,7 +20,7 @@ import zlib
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rest_common import ROOT, machine, results_note, write_section  # noqa: E402
+from rest_common import ROOT, machine, publish, results_note  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "deploy"))
 from runtime_requirements import RUNTIME_LOCK, normalize, parse_lock  # noqa: E402
@@ -87,10 +87,7 @@ def main() -> int:
         "dev_cuda_mib": {d: tree_mib(site / d) for d in ("nvidia", "triton") if (site / d).is_dir()},
         "largest_packages_mib": dict(sorted(per_package.items(), key=lambda kv: -kv[1])[: args.top]),
     }  # fmt: skip
-    section = render(report)
-    print(section)
-    if args.write:
-        write_section(args.write, TITLE, section, report, RESULTS)
+    publish(args.write, TITLE, render(report), report, RESULTS)
     return 0
 
 

@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rest_common import ROOT, free_port, machine, results_note, write_section  # noqa: E402
+from rest_common import ROOT, free_port, machine, publish, results_note  # noqa: E402
 
 TITLE = "From a fresh clone: make run to serving"
 RESULTS = "make_run"
@@ -99,10 +99,7 @@ def main() -> int:
     args = ap.parse_args()
     report = {"machine": machine(), "result": run(args.timeout)}
     report["machine_end"] = machine()
-    section = render(report)
-    print(section)
-    if args.write:
-        write_section(args.write, TITLE, section, report, RESULTS)
+    publish(args.write, TITLE, render(report), report, RESULTS)
     return 0
 
 

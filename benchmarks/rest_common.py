@@ -109,6 +109,13 @@ def write_section(path: Path, title: str, section: str, results: dict | None = N
     path.write_text(text.rstrip("\n") + "\n")
 
 
+def publish(path: Path | None, title: str, section: str, results: dict, name: str) -> None:
+    """Print a benchmark's section; with ``path`` (its ``--write``), also put it there and its results beside it."""
+    print(section)
+    if path:
+        write_section(path, title, section, results, name)
+
+
 def start_serve(args: list[str], log_path: Path, *, env: dict[str, str] | None = None,
                 timeout: float = 300.0) -> tuple[subprocess.Popen, str]:  # fmt: skip
     """``speechmesh serve ARGS`` (give --port) from the repository root, once /readyz answers 200; exits with the

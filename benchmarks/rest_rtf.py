@@ -20,7 +20,7 @@ from collections import defaultdict
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rest_common import clips, free_port, machine, model_dir, results_note, start_serve, write_section  # noqa: E402
+from rest_common import clips, free_port, machine, model_dir, publish, results_note, start_serve  # noqa: E402
 
 TITLE = "REST service: real-time factor by input"
 RESULTS = "rest_rtf"
@@ -126,10 +126,7 @@ def main() -> int:
         proc.wait(30)
     report = {"model": described, "repeats": args.repeats, "machine_start": start, "machine_end": machine(),
               "command": "benchmarks/rest_rtf.py --write docs/benchmarks.md", "clips": measured}  # fmt: skip
-    section = render(report)
-    print(section)
-    if args.write:
-        write_section(args.write, TITLE, section, report, RESULTS)
+    publish(args.write, TITLE, render(report), report, RESULTS)
     return 0
 
 

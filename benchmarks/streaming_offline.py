@@ -22,7 +22,7 @@ import numpy as np
 import soundfile as sf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rest_common import ROOT, clips, free_port, machine, results_note, start_serve, write_section  # noqa: E402
+from rest_common import ROOT, clips, free_port, machine, publish, results_note, start_serve  # noqa: E402
 
 TITLE = "Streamed against offline: measured"
 RESULTS = "streaming_offline"
@@ -118,10 +118,7 @@ def main() -> int:
                       ("bundled default model", ROOT / "service" / "speechmesh" / "models" / "default")]  # fmt: skip
         report = {"machine": machine(), "chunk_ms": round(CHUNK_S * 1e3),
                   "models": [measure(name, Path(path), wanted) for name, path in models]}  # fmt: skip
-    section = render(report)
-    print(section)
-    if args.write:
-        write_section(args.write, TITLE, section, report, RESULTS)
+    publish(args.write, TITLE, render(report), report, RESULTS)
     return 0
 
 
