@@ -14,7 +14,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from shared_data import SPEECH
@@ -77,31 +76,6 @@ def test_the_servers_and_streaming_import_without_torch(tmp_path):
 
 
 BUNDLED = REPO / "service" / "speechmesh" / "models" / "default"
-
-
-def fixed_batch(cfg):
-    """The fixed input of tests/data/default_model_forward.npz (see test_model.py)."""
-    from speechmesh.inference import BatchInputs
-
-    rng = np.random.default_rng(0)
-    lengths = np.array([40, 25], np.int64)
-    mel = (rng.standard_normal((2, 40, cfg.n_mels)) * 20 - 40).astype(np.float32)
-    text = rng.standard_normal((2, 40, cfg.text_dim)).astype(np.float32)
-    style = np.full((2, cfg.n_styles), 1.0 / cfg.n_styles, np.float32)
-    style[1] = 0
-    style[1, 2] = 1
-    return BatchInputs(mel, text, style, lengths, np.array([1.0, 0.0], np.float32))
-
-
-def test_the_shipped_graph_is_the_bundled_weights():
-    """The package's model.onnx (what a torch-free server runs) gives the saved torch forward of the weights."""
-    from speechmesh.inference import Predictor
-
-    assert (BUNDLED / "model.onnx").is_file()
-    predictor = Predictor(BUNDLED)
-    out = predictor.run_batch(fixed_batch(predictor.card.config))
-    ref = np.load(REPO / "tests" / "data" / "default_model_forward.npz")["output"]
-    np.testing.assert_allclose(out, ref, atol=1e-5)
 
 
 def test_a_graph_exported_from_other_weights_is_refused(tmp_path):

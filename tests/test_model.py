@@ -185,12 +185,10 @@ def test_onnx_providers_are_configurable_and_a_missing_one_says_what_to_install(
 BUNDLED = Path(__file__).resolve().parents[1] / "service" / "speechmesh" / "models" / "default"
 
 
-def test_the_bundled_model_loads_and_gives_the_outputs_it_gave_before_the_config_split():
-    """tests/data/default_model_forward.npz: the bundled model's output on this fixed input, saved before the
-    architecture config lost its training-only keys and the fusion became a module (the same weights, same keys)."""
-    model, card = load_model_dir(BUNDLED)
-    cfg = model.cfg
-    assert card.training["text_dropout"] == 0.3  # the old card's config key, now where training settings live
+def fixed_batch(cfg: ModelConfig):
+    """The fixed input of tests/data/default_model_forward.npz."""
+    from speechmesh.inference import BatchInputs
+
     rng = np.random.default_rng(0)
     lengths = np.array([40, 25], np.int64)
     mel = (rng.standard_normal((2, 40, cfg.n_mels)) * 20 - 40).astype(np.float32)
@@ -198,11 +196,31 @@ def test_the_bundled_model_loads_and_gives_the_outputs_it_gave_before_the_config
     style = np.full((2, cfg.n_styles), 1.0 / cfg.n_styles, np.float32)
     style[1] = 0
     style[1, 2] = 1
-    present = np.array([1.0, 0.0], np.float32)
+    return BatchInputs(mel, text, style, lengths, np.array([1.0, 0.0], np.float32))
+
+
+SAVED_FORWARD = Path(__file__).parent / "data" / "default_model_forward.npz"
+
+
+def test_the_bundled_model_loads_and_gives_the_outputs_it_gave_before_the_config_split():
+    """tests/data/default_model_forward.npz: the bundled model's output on this fixed input, saved before the
+    architecture config lost its training-only keys and the fusion became a module (the same weights, same keys)."""
+    model, card = load_model_dir(BUNDLED)
+    assert card.training["text_dropout"] == 0.3  # the old card's config key, now where training settings live
+    b = fixed_batch(model.cfg)
     with torch.no_grad():
-        out = model(*(torch.from_numpy(a) for a in (mel, text, style, lengths, present))).numpy()
-    ref = np.load(Path(__file__).parent / "data" / "default_model_forward.npz")["output"]
-    np.testing.assert_allclose(out, ref, atol=1e-5)
+        out = model(*(torch.from_numpy(a) for a in (b.mel, b.text, b.style, b.lengths, b.text_present))).numpy()
+    np.testing.assert_allclose(out, np.load(SAVED_FORWARD)["output"], atol=1e-5)
+
+
+def test_the_shipped_graph_is_the_bundled_weights():
+    """The package's model.onnx (what a torch-free server runs) gives the saved torch forward of the weights."""
+    from speechmesh.inference import Predictor
+
+    assert (BUNDLED / "model.onnx").is_file()
+    predictor = Predictor(BUNDLED)
+    out = predictor.run_batch(fixed_batch(predictor.card.config))
+    np.testing.assert_allclose(out, np.load(SAVED_FORWARD)["output"], atol=1e-5)
 
 
 @pytest.mark.parametrize(("field", "value", "says"), [
