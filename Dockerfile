@@ -22,7 +22,7 @@ RUN --mount=type=bind,target=/ctx \
 
 # --- 2. the Python environment: the runtime lock (no torch), the package, the text model's graph ----------------
 FROM ${PYTHON_IMAGE} AS build
-ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PATH=/opt/venv/bin:$PATH SPEECHMESH_CACHE=/var/cache/speechmesh
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PATH=/opt/venv/bin:$PATH SPEECHMESH_CACHE=/opt/speechmesh
 RUN python -m venv /opt/venv
 WORKDIR /src
 # Exactly the serving set (deploy/runtime_requirements.py generates it from pyproject and requirements.lock):
@@ -36,7 +36,8 @@ RUN pip install --no-deps . \
 COPY --from=web /src/service/speechmesh/server/web /opt/venv/lib/python3.11/site-packages/speechmesh/server/web
 COPY proto ./proto
 # Built in, so no replica does it at startup: the gRPC stubs and Audio2Face-3D's descriptors (speechmesh/_gen, from
-# proto/) and the text model's ONNX graph (into the cache the runtime stage keeps); the fusion model's graph ships
+# proto/) and the text model's ONNX graph (into /opt/speechmesh, read-only at run time as SPEECHMESH_PREBUILT, so a
+# fresh cache volume does not hide it); the fusion model's graph ships
 # in the package beside its weights. Then a smoke import.
 RUN SPEECHMESH_PROTO_DIR=/src/proto python -m speechmesh.server.proto \
     && SPEECHMESH_PROTO_DIR=/src/proto python -m speechmesh.server.a2f_proto \
@@ -53,9 +54,9 @@ RUN groupadd --system --gid 10001 speechmesh \
          --shell /usr/sbin/nologin speechmesh \
     && install -d -o speechmesh -g speechmesh /var/cache/speechmesh
 COPY --from=build /opt/venv /opt/venv
-COPY --from=build --chown=10001:10001 /var/cache/speechmesh /var/cache/speechmesh
+COPY --from=build /opt/speechmesh /opt/speechmesh
 # SPEECHMESH_HOST: listen on every interface (the default, 127.0.0.1, is unreachable from outside a container).
-# SPEECHMESH_CACHE, XDG_CACHE_HOME, HF_HOME: the one writable place (it holds the text model's graph).
+# SPEECHMESH_CACHE, XDG_CACHE_HOME, HF_HOME: the one writable place; SPEECHMESH_PREBUILT: the text model's graph.
 # *_OFFLINE: nothing is ever fetched from a model hub at run time; the text model ships inside its wheel.
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
@@ -63,6 +64,7 @@ ENV PATH=/opt/venv/bin:$PATH \
     SPEECHMESH_PORT=8000 \
     SPEECHMESH_GRPC_PORT=50051 \
     SPEECHMESH_CACHE=/var/cache/speechmesh \
+    SPEECHMESH_PREBUILT=/opt/speechmesh \
     XDG_CACHE_HOME=/var/cache/speechmesh \
     HF_HOME=/var/cache/speechmesh/huggingface \
     HF_HUB_OFFLINE=1 \

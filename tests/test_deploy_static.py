@@ -22,7 +22,8 @@ from test_deploy_topology import NGINX, NGINX_CONF, render_nginx_conf
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
 K8S = DEPLOY / "k8s"
-EXTRA_VARIABLES = {"SPEECHMESH_CACHE", "SPEECHMESH_PROTO_DIR"}  # read outside ServerSettings (inference.py, proto.py)
+# read outside ServerSettings (inference.py and text_onnx.py, text_onnx.py, proto.py)
+EXTRA_VARIABLES = {"SPEECHMESH_CACHE", "SPEECHMESH_PREBUILT", "SPEECHMESH_PROTO_DIR"}
 
 
 # --- the Dockerfile ---------------------------------------------------------------------------------------------
@@ -106,8 +107,8 @@ def test_the_image_is_multi_stage_with_a_web_build_and_a_slim_runtime():
     copies_from = [i.args for i in FINAL.all("COPY") if i.args.startswith("--from=")]
     assert copies_from == [
         "--from=build /opt/venv /opt/venv",
-        "--from=build --chown=10001:10001 /var/cache/speechmesh /var/cache/speechmesh",
-    ], "the runtime takes only the finished venv and the cache with the text model's graph"
+        "--from=build /opt/speechmesh /opt/speechmesh",
+    ], "the runtime takes only the finished venv and the text model's prebuilt graph"
     web = STAGES[0].all("RUN")[0].args
     assert "npm ci" in web and "npm run" in web and "build" in web and "clients/web/package.json" in web
     build_copies = " ".join(i.args for i in STAGES[1].all("COPY"))
@@ -423,7 +424,7 @@ def test_deployment_has_probes_resources_and_env():
     pause = float(c["lifecycle"]["preStop"]["exec"]["command"][-1])
     assert pod["spec"]["terminationGracePeriodSeconds"] > grace + pause
     mounts = {m["mountPath"] for m in c["volumeMounts"]}
-    cache = re.search(r"SPEECHMESH_CACHE=(\S+)", DOCKERFILE)[1]
+    cache = re.findall(r"SPEECHMESH_CACHE=(\S+)", DOCKERFILE)[-1]  # the runtime stage's (the build's is its own)
     assert c["securityContext"]["readOnlyRootFilesystem"] and {cache, "/tmp"} <= mounts  # the only writable places
 
 

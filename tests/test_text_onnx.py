@@ -230,3 +230,17 @@ def test_bad_bert_folders_are_clear_errors(tmp_path: Path, monkeypatch: pytest.M
 def test_thread_count_must_be_positive() -> None:
     with pytest.raises(ValueError, match="positive integer"):
         text_features.set_text_model_threads(0)
+
+
+def test_a_prebuilt_graph_is_used_before_the_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """An image builds the graph into SPEECHMESH_PREBUILT, so a fresh (empty) cache volume neither hides it nor
+    makes every replica build its own."""
+    folder = _save_tiny_bert(tmp_path / "bert", "gelu", False, True)
+    monkeypatch.setenv("SPEECHMESH_CACHE", str(tmp_path / "image"))
+    built = text_onnx.ensure_text_onnx(folder)
+    monkeypatch.setenv("SPEECHMESH_PREBUILT", str(tmp_path / "image"))
+    monkeypatch.setenv("SPEECHMESH_CACHE", str(tmp_path / "volume"))
+    assert text_onnx.ensure_text_onnx(folder) == built
+    assert not (tmp_path / "volume").exists()  # nothing built or written into the cache
+    monkeypatch.setenv("SPEECHMESH_PREBUILT", str(tmp_path / "elsewhere"))  # without it there: built in the cache
+    assert text_onnx.ensure_text_onnx(folder).parent == tmp_path / "volume" / "onnx"

@@ -6,7 +6,8 @@ weights (read with numpy) instead of being exported from a torch module. It repr
 embeddings, LayerNorm, then per layer self-attention with an additive padding mask, residual + LayerNorm, a
 feed-forward block with the config's activation, residual + LayerNorm.
 
-Built graphs are cached under ``$SPEECHMESH_CACHE/onnx`` (default ``~/.cache/speechmesh/onnx``), named by a hash
+Built graphs are cached under ``$SPEECHMESH_CACHE/onnx`` (default ``~/.cache/speechmesh/onnx``; a graph in
+``$SPEECHMESH_PREBUILT/onnx``, where an image builds it, is used first), named by a hash
 of the builder version, config.json and model.safetensors, so changed weights never reuse a stale graph.
 ``python -m speechmesh.text_onnx [FOLDER]`` builds it ahead of time (at install or image build); otherwise the
 first use builds it.
@@ -297,9 +298,22 @@ def build_bert_graph(folder: str | Path) -> Any:
     return model
 
 
+def prebuilt_path(folder: str | Path) -> Path | None:
+    """The folder's graph in ``$SPEECHMESH_PREBUILT/onnx`` (built into a read-only image, where the writable cache
+    may be a fresh volume), if that variable names a folder that has it."""
+    root = os.environ.get("SPEECHMESH_PREBUILT")
+    if not root:
+        return None
+    path = Path(root) / "onnx" / text_onnx_path(folder).name
+    return path if path.is_file() else None
+
+
 def ensure_text_onnx(folder: str | Path) -> Path:
-    """The cached graph of the folder's model, built first when missing (written to a temporary file and then
+    """The folder's graph: prebuilt, cached, or built now into the cache (written to a temporary file and then
     renamed, so a reader never sees half a file and concurrent builders do not clash)."""
+    prebuilt = prebuilt_path(folder)
+    if prebuilt is not None:
+        return prebuilt
     path = text_onnx_path(folder)
     if path.is_file():
         return path
