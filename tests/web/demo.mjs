@@ -52,10 +52,11 @@ try {
     word: document.querySelector('#timeline .word.current')?.textContent ?? null,
   }))));
 
-  // Play: the influences move while the audio's clock runs.
+  // Play: the influences move while the audio's clock runs. Three read-outs, about 0.4 s of a 1.1 s clip: a slow
+  // page must not reach the end first, or the press below (meant to pause) would start it again.
   await press('#play');
   report.playing = [];
-  for (let i = 0; i < 5; i++) {
+  for (let i = 0; i < 3; i++) {
     await page.waitForTimeout(100);
     report.playing.push(await sample());
   }
