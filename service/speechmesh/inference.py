@@ -13,7 +13,16 @@ import numpy as np
 
 from .errors import ModelDirError
 from .features import ClipFeatures
-from .modeldir import CARD_FILE, ONNX_FILE, WEIGHTS_FILE, ModelCard, load_model_dir, read_card, require_torch
+from .modeldir import (
+    CARD_FILE,
+    ONNX_FILE,
+    WEIGHTS_FILE,
+    ModelCard,
+    load_model_dir,
+    read_card,
+    require_torch,
+    weights_path,
+)
 from .onnx_export import DEFAULT_PROVIDERS, WEIGHTS_DIGEST_KEY, OnnxRunner, weights_digest
 
 if TYPE_CHECKING:
@@ -101,16 +110,15 @@ class Predictor:
         self._onnx: OnnxRunner | None = None
         if engine == "onnx":
             self.card = read_card(model_dir)
-            if not (Path(model_dir) / WEIGHTS_FILE).is_file():
-                raise ModelDirError(
-                    f"{Path(model_dir) / WEIGHTS_FILE} is missing; train a model or point at a model directory."
-                )
+            weights = weights_path(model_dir)
             graph = onnx_graph_path(model_dir)
             self._onnx = OnnxRunner(graph, threads=threads, providers=providers or DEFAULT_PROVIDERS)
-            stamped = self._onnx.metadata.get(WEIGHTS_DIGEST_KEY)
+            # A cached export is keyed by the weights' bytes; only the directory's own graph can be stale.
+            own = graph == Path(model_dir) / ONNX_FILE
+            stamped = self._onnx.metadata.get(WEIGHTS_DIGEST_KEY) if own else None
             if stamped is not None and stamped != weights_digest(model_dir):
                 raise ModelDirError(
-                    f"{graph} was exported from other weights than {Path(model_dir) / WEIGHTS_FILE}; export it again "
+                    f"{graph} was exported from other weights than {weights}; export it again "
                     "(speechmesh export-onnx MODEL_DIR, with the training extra) or remove it."
                 )
         else:

@@ -95,6 +95,14 @@ def read_card(path: str | Path) -> ModelCard:
         raise ModelDirError(f"{card_path} is not a valid model card: {exc}") from None
 
 
+def weights_path(path: str | Path) -> Path:
+    """The directory's weights file; ModelDirError when it is missing."""
+    weights = Path(path) / WEIGHTS_FILE
+    if not weights.is_file():
+        raise ModelDirError(f"{weights} is missing; train a model or point at a model directory.")
+    return weights
+
+
 def load_model_dir(path: str | Path) -> tuple[JointAudioTextModel, ModelCard]:
     """Load weights and card; the model comes back in eval mode on CPU (needs torch: ``speechmesh[train]``)."""
     require_torch(f"loading the weights of {path} as a network")
@@ -103,9 +111,7 @@ def load_model_dir(path: str | Path) -> tuple[JointAudioTextModel, ModelCard]:
     from .model import JointAudioTextModel
 
     card = read_card(path)
-    weights = Path(path) / WEIGHTS_FILE
-    if not weights.is_file():
-        raise ModelDirError(f"{weights} is missing; train a model or point at a model directory.")
+    weights = weights_path(path)
     model = JointAudioTextModel(card.config)
     try:
         model.load_state_dict(load_file(str(weights)))

@@ -283,11 +283,9 @@ _HIDDEN_SIZE_KEYS = ("hidden_size", "n_embd", "d_model", "dim")
 
 def _configured_dim(path: str) -> int | None:
     """The hidden size config.json states, so that sizing zeros (audio-only requests) loads no model."""
-    import json
-
     try:
-        config = json.loads((Path(path) / "config.json").read_text())
-    except (OSError, ValueError):
+        config = read_config(path)
+    except ModelDirError:  # loading the model then says what is wrong
         return None
     for key in _HIDDEN_SIZE_KEYS:
         value = config.get(key)
