@@ -226,8 +226,6 @@ def _finish(mono: np.ndarray, rate: int, max_seconds: float) -> Audio:
 
 
 def _resample(samples: np.ndarray, rate: int) -> np.ndarray:
-    if rate == SAMPLE_RATE:
-        return samples
     return np.ascontiguousarray(resample_16k(samples, rate), dtype=np.float32)
 
 
@@ -369,12 +367,17 @@ def fine_mel_power(x: np.ndarray, basis: np.ndarray) -> np.ndarray:
     half = N_FFT // 2
     padded = np.pad(np.asarray(x, dtype=np.float32), (half, half))
     frames = np.lib.stride_tricks.sliding_window_view(padded, N_FFT)[::FINE_HOP]
-    window = fine_window()
     out = np.empty((len(frames), basis.shape[0]), np.float64)
     for a in range(0, len(frames), _STFT_BLOCK):
-        spec = np.fft.rfft(frames[a : a + _STFT_BLOCK] * window, axis=1)
-        out[a : a + _STFT_BLOCK] = (spec.real**2 + spec.imag**2) @ basis.T
+        out[a : a + _STFT_BLOCK] = frames_mel_power(frames[a : a + _STFT_BLOCK], basis)
     return out
+
+
+def frames_mel_power(frames: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """Mel power (F, n_mels) float64 of F sample frames (F, N_FFT) under ``fine_window()``: the one formula that
+    ``fine_mel_power`` and the streaming front end share, so streamed and offline mels are the same numbers."""
+    spec = np.fft.rfft(frames * fine_window(), axis=1)
+    return (spec.real**2 + spec.imag**2) @ basis.T
 
 
 def power_to_db(power: np.ndarray) -> np.ndarray:

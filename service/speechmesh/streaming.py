@@ -27,7 +27,6 @@ import numpy as np
 
 from .audio import (
     ACTIVE_GATE_DB,
-    DB_AMIN,
     FINE_HOP,
     LOUDNESS_BLOCK_S,
     MIN_ACTIVE_RMS,
@@ -37,10 +36,11 @@ from .audio import (
     SAMPLE_RATE,
     TARGET_RMS,
     Audio,
-    fine_window,
     frame_count,
+    frames_mel_power,
     mel_basis,
     pool_fine_frames,
+    power_to_db,
 )
 from .errors import AudioTooLongError, AudioTooShortError, InvalidAudioError, SpeechmeshError
 from .words import Phone, Word, parse_words
@@ -156,7 +156,6 @@ class StreamingMel:
         self.samples = _Growing((), np.float32)
         self.fine = _Growing((n_mels,), np.float64)  # mel power at gain 1
         self._basis = mel_basis(n_mels)
-        self._window = fine_window()
         self._blocks = _Growing((), np.float64)
         self.ended = False
 
@@ -198,8 +197,7 @@ class StreamingMel:
         if b > a:
             seg[a - lo : b - lo] = x[a:b]
         frames = np.lib.stride_tricks.sliding_window_view(seg, N_FFT)[::FINE_HOP]
-        spec = np.abs(np.fft.rfft(frames * self._window.astype(np.float32), n=N_FFT, axis=1))
-        self.fine.extend((spec.astype(np.float64) ** 2) @ self._basis.T)
+        self.fine.extend(frames_mel_power(frames, self._basis))
 
     def gain(self) -> float:
         self.update()
@@ -240,7 +238,7 @@ class StreamingMel:
         audio's so far)."""
         gain = self.gain() if gain is None else gain
         pooled = self._pooled(a, b, fps)
-        return (10.0 * np.log10(np.maximum(DB_AMIN, pooled * (gain * gain)))).astype(np.float32)
+        return power_to_db(pooled * (gain * gain)).astype(np.float32)
 
 
 # --- words -----------------------------------------------------------------------------------------------------
