@@ -24,7 +24,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import urllib.request
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -70,33 +69,15 @@ def animate_once(args: list[str], env: dict[str, str], out: Path) -> tuple[float
 
 def serve_once(env: dict[str, str], log_path: Path, timeout: float = 300.0) -> float:
     """Seconds from starting `speechmesh serve` until /readyz answers 200; the server is then stopped."""
-    from rest_common import free_port
+    import httpx2  # noqa: F401 - the readiness probe's client, imported before the clock starts
+    from rest_common import free_port, start_serve, stop_serve
 
-    port, grpc_port = free_port(), free_port()
-    url = f"http://127.0.0.1:{port}/readyz"
-    with log_path.open("w") as log:
-        t0 = time.perf_counter()
-        proc = subprocess.Popen([sys.executable, "-m", "speechmesh.cli", "serve", "--host", "127.0.0.1", "--port",
-                                 str(port), "--grpc-port", str(grpc_port)], stdout=log, stderr=subprocess.STDOUT,
-                                env=env, cwd=ROOT)  # fmt: skip
-        try:
-            while True:
-                if proc.poll() is not None or time.perf_counter() - t0 > timeout:
-                    raise SystemExit(f"the server did not become ready:\n{log_path.read_text()[-4000:]}")
-                try:
-                    with urllib.request.urlopen(url, timeout=1) as answer:
-                        if answer.status == 200:
-                            return time.perf_counter() - t0
-                except OSError:  # not listening yet, or 503 while starting
-                    pass
-                time.sleep(0.02)
-        finally:
-            proc.terminate()
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+    args = ["--host", "127.0.0.1", "--port", str(free_port()), "--grpc-port", str(free_port())]
+    t0 = time.perf_counter()
+    proc, _ = start_serve(args, log_path, env=env, timeout=timeout, poll=0.02)
+    ready = time.perf_counter() - t0
+    stop_serve(proc, grace=30)
+    return ready
 
 
 def summarise(first: float, walls: list[float], stages: list[dict[str, float]] | None = None) -> dict:

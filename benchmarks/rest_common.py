@@ -15,7 +15,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 # the live-server tests' helpers: the same real clips, free ports and serve-until-ready loop, written once
-from test_server_support import free_port  # noqa: E402, F401 - re-exported for the benchmarks
+from test_server_support import free_port, stop_serve  # noqa: E402, F401 - re-exported for the benchmarks
 from test_server_support import speech_clips as clips  # noqa: E402
 from test_server_support import start_serve as _start_serve  # noqa: E402
 
@@ -116,11 +116,11 @@ def publish(path: Path | None, title: str, section: str, results: dict, name: st
         write_section(path, title, section, results, name)
 
 
-def start_serve(args: list[str], log_path: Path, *, env: dict[str, str] | None = None,
-                timeout: float = 300.0) -> tuple[subprocess.Popen, str]:  # fmt: skip
+def start_serve(args: list[str], log_path: Path, *, env: dict[str, str] | None = None, timeout: float = 300.0,
+                poll: float = 0.2) -> tuple[subprocess.Popen, str]:  # fmt: skip
     """``speechmesh serve ARGS`` (give --port) from the repository root, once /readyz answers 200; exits with the
     log's tail if the server stops or is not ready in time."""
     try:
-        return _start_serve(args, log_path, env=env, timeout=timeout, cwd=ROOT)
+        return _start_serve(args, log_path, env=env, timeout=timeout, cwd=ROOT, poll=poll)
     except RuntimeError as exc:
         raise SystemExit(f"{exc}\n(the whole log: {log_path})") from None

@@ -20,7 +20,16 @@ from collections import defaultdict
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rest_common import clips, free_port, machine, model_dir, publish, results_note, start_serve  # noqa: E402
+from rest_common import (  # noqa: E402
+    clips,
+    free_port,
+    machine,
+    model_dir,
+    publish,
+    results_note,
+    start_serve,
+    stop_serve,
+)
 
 TITLE = "REST service: real-time factor by input"
 RESULTS = "rest_rtf"
@@ -122,8 +131,7 @@ def main() -> int:
     try:
         measured = [measure(base, clip, args.repeats) for clip in chosen]
     finally:
-        proc.terminate()
-        proc.wait(30)
+        stop_serve(proc, grace=30)
     report = {"model": described, "repeats": args.repeats, "machine_start": start, "machine_end": machine(),
               "command": "benchmarks/rest_rtf.py --write docs/benchmarks.md", "clips": measured}  # fmt: skip
     publish(args.write, TITLE, render(report), report, RESULTS)

@@ -8,7 +8,6 @@ an import that crept back in shows up here.
 from __future__ import annotations
 
 import json
-import re
 import shutil
 import subprocess
 import sys
@@ -17,17 +16,19 @@ from pathlib import Path
 import pytest
 
 from shared_data import SPEECH
+from test_deploy_static import load_runtime_requirements
 
 REPO = Path(__file__).resolve().parent.parent
 HEAVY = ("torch", "transformers", "librosa", "numba", "sentence_transformers")
 CLIP = SPEECH / "cmusphinx_goforward.wav"
 
 
+RR = load_runtime_requirements()
+
+
 def runtime_distributions() -> set[str]:
     """The distributions a serving install has: requirements-runtime.lock's pins, the two packages, the venv's own."""
-    names = {re.sub(r"[-_.]+", "-", line.split("==")[0]).lower()
-             for line in (REPO / "requirements-runtime.lock").read_text().splitlines()
-             if line and not line.startswith("#")}  # fmt: skip
+    names = {RR.normalize(name) for name, _, _ in RR.parse_lock(RR.RUNTIME_LOCK.read_text())}
     return names | {"speechmesh", "speechmesh-client", "pip", "setuptools"}  # pip, setuptools: every venv has them
 
 
@@ -46,7 +47,7 @@ def heavy_modules_after(code: str, tmp_path: Path) -> list[str]:
     found = json.loads(done.stdout.strip().splitlines()[-1])
     have = runtime_distributions()
     outside = {top: dists for top, dists in found["owners"].items()
-               if not any(re.sub(r"[-_.]+", "-", d).lower() in have for d in dists)}  # fmt: skip
+               if not any(RR.normalize(d) in have for d in dists)}  # fmt: skip
     assert not outside, f"imported from distributions that requirements-runtime.lock lacks: {outside}"
     return found["heavy"]
 

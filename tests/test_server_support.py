@@ -78,8 +78,9 @@ def free_port() -> int:
 
 
 def start_serve(args: list[str], log_path: Path, *, env: dict[str, str] | None = None, timeout: float = 180.0,
-                cwd: Path | None = None):  # fmt: skip
-    """``speechmesh serve ARGS`` (give --port) in a subprocess, its output in ``log_path``, once /readyz answers 200.
+                cwd: Path | None = None, poll: float = 0.2):  # fmt: skip
+    """``speechmesh serve ARGS`` (give --port) in a subprocess, its output in ``log_path``, once /readyz answers 200
+    (asked every ``poll`` seconds).
 
     Returns (process, base URL); raises RuntimeError with the log's tail when it exits or is not ready in time.
     """
@@ -104,7 +105,7 @@ def start_serve(args: list[str], log_path: Path, *, env: dict[str, str] | None =
                 return proc, base
         except httpx.TransportError:
             pass
-        time.sleep(0.2)
+        time.sleep(poll)
 
 
 def stop_serve(proc, grace: float = 10.0) -> None:
