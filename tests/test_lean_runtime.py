@@ -93,3 +93,28 @@ def test_a_graph_exported_from_other_weights_is_refused(tmp_path):
     onnx.save(graph, str(model_dir / "model.onnx"))
     with pytest.raises(ModelDirError, match="exported from other weights.*export-onnx"):
         Predictor(model_dir)
+
+
+def test_without_torch_jobs_that_need_the_network_say_how_to_get_it(tmp_path):
+    """On a serving install (torch blocked here), loading weights as a network, or serving a model directory that
+    has no ONNX graph (it would have to be exported), is a ModelDirError that names the training extra."""
+    from test_text_onnx import BLOCK_TORCH
+
+    model_dir = tmp_path / "model"
+    shutil.copytree(BUNDLED, model_dir)
+    (model_dir / "model.onnx").unlink()
+    code = BLOCK_TORCH + (
+        "import os\n"
+        f"os.environ['SPEECHMESH_CACHE'] = {str(tmp_path / 'cache')!r}\n"
+        "from speechmesh.errors import ModelDirError\n"
+        "from speechmesh.inference import Predictor\n"
+        "from speechmesh.modeldir import load_model_dir\n"
+        "for job in (lambda: load_model_dir(%r), lambda: Predictor(%r)):\n"
+        "    try:\n"
+        "        job()\n"
+        "    except ModelDirError as exc:\n"
+        "        assert \"pip install 'speechmesh[train]'\" in str(exc), exc\n"
+        "    else:\n"
+        "        raise AssertionError('no error')\n" % (str(model_dir), str(model_dir))
+    )
+    assert heavy_modules_after(code, tmp_path) == []
