@@ -411,6 +411,11 @@ def _mel_to_hz(mel: np.ndarray) -> np.ndarray:
     return np.where(mel >= 15.0, 1000.0 * np.exp(log_step * (mel - 15.0)), mel * (200.0 / 3.0))
 
 
+def mel_centres(n_mels: int = N_MELS) -> np.ndarray:
+    """Centre frequency in Hz of each band of ``mel_basis(n_mels)``."""
+    return _mel_to_hz(np.linspace(_hz_to_mel(0.0), _hz_to_mel(SAMPLE_RATE / 2), n_mels + 2))[1:-1]
+
+
 @lru_cache(maxsize=8)
 def mel_basis(n_mels: int) -> np.ndarray:
     """The mel filterbank (n_mels × N_FFT/2+1) that mel_features uses, float64 (read-only).

@@ -20,7 +20,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                  "model_id": args.model_id, "val_split": args.val_split, "threads": args.threads,
                  "lip_gap_weight": args.lip_gap_weight, "init_from": args.init_from,
                  "phone_features": True if args.phone_features else None,
-                 "closure_weight": args.closure_weight}  # fmt: skip
+                 "closure_weight": args.closure_weight, "emotion_share": args.emotion_share}  # fmt: skip
     if args.config:
         settings = TrainSettings.from_file(args.config, **overrides)
     else:
@@ -193,6 +193,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--closure-weight",
         type=float,
         help="extra weight of the lip-gap loss on P/B/M frames (a frame counts 1 + W times; default 0)",
+    )
+    p.add_argument(
+        "--emotion-share",
+        type=float,
+        help="share of clips trained with a sampled emotion input and its expression on the target (0: no input)",
     )
     p.add_argument("--out", required=True, help="model directory to write (resumes when it holds a checkpoint)")
     p.add_argument("--epochs", type=int)

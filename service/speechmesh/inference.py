@@ -38,21 +38,33 @@ class BatchInputs:
     style: np.ndarray  # B × S
     lengths: np.ndarray  # B, int64
     text_present: np.ndarray  # B
+    emotion: np.ndarray | None = None  # B × T × 10 (emotion.EMOTIONS); None: neutral
 
 
-def collate(items: Sequence[tuple[ClipFeatures, np.ndarray]]) -> BatchInputs:
+# One clip for the network: its features, its style vector (S) and optionally its emotion per frame (T × 10).
+Item = tuple[ClipFeatures, np.ndarray] | tuple[ClipFeatures, np.ndarray, "np.ndarray | None"]
+
+
+def collate(items: Sequence[Item]) -> BatchInputs:
     """Pad clips at the end to the longest; the model masks the padding exactly."""
-    lengths = np.array([f.n_frames for f, _ in items], dtype=np.int64)
+    lengths = np.array([item[0].n_frames for item in items], dtype=np.int64)
     t = int(lengths.max())
     b = len(items)
     mel = np.zeros((b, t, items[0][0].mel.shape[1]), np.float32)
     text = np.zeros((b, t, items[0][0].text.shape[1]), np.float32)
-    for i, (f, _) in enumerate(items):
+    emotions = [item[2] if len(item) > 2 else None for item in items]
+    emotion = None
+    if any(e is not None for e in emotions):
+        emotion = np.zeros((b, t, next(e for e in emotions if e is not None).shape[1]), np.float32)
+    for i, item in enumerate(items):
+        f = item[0]
         mel[i, : f.n_frames] = f.mel
         text[i, : f.n_frames] = f.text
-    style = np.stack([s for _, s in items]).astype(np.float32)
-    present = np.array([1.0 if f.text_present else 0.0 for f, _ in items], np.float32)
-    return BatchInputs(mel, text, style, lengths, present)
+        if emotion is not None and emotions[i] is not None:
+            emotion[i, : f.n_frames] = emotions[i][: f.n_frames]
+    style = np.stack([item[1] for item in items]).astype(np.float32)
+    present = np.array([1.0 if item[0].text_present else 0.0 for item in items], np.float32)
+    return BatchInputs(mel, text, style, lengths, present, emotion)
 
 
 def run_torch(model: JointAudioTextModel, batch: BatchInputs) -> np.ndarray:
@@ -65,6 +77,7 @@ def run_torch(model: JointAudioTextModel, batch: BatchInputs) -> np.ndarray:
             torch.from_numpy(batch.style),
             torch.from_numpy(batch.lengths),
             torch.from_numpy(batch.text_present),
+            None if batch.emotion is None else torch.from_numpy(batch.emotion),
         )
     return out.numpy()
 
@@ -130,15 +143,20 @@ class Predictor:
 
     def run_batch(self, batch: BatchInputs) -> np.ndarray:
         if self._onnx is not None:
-            return self._onnx(batch.mel, batch.text, batch.style, batch.lengths, batch.text_present)
+            return self._onnx(batch.mel, batch.text, batch.style, batch.lengths, batch.text_present, batch.emotion)
         assert self.model is not None  # engine="torch"
         return run_torch(self.model, batch)
 
-    def predict_many(self, items: Sequence[tuple[ClipFeatures, np.ndarray]]) -> list[np.ndarray]:
-        """One output (T_i × D) per (features, style vector), computed as one padded batch."""
+    @property
+    def n_emotions(self) -> int:
+        """Emotions the network takes per frame (0: a model trained without the emotion input)."""
+        return self.card.config.n_emotions
+
+    def predict_many(self, items: Sequence[Item]) -> list[np.ndarray]:
+        """One output (T_i × D) per (features, style vector[, emotion frames]), computed as one padded batch."""
         batch = collate(items)
         out = self.run_batch(batch)
         return [out[i, : int(n)] for i, n in enumerate(batch.lengths)]
 
-    def predict(self, features: ClipFeatures, style: np.ndarray) -> np.ndarray:
-        return self.predict_many([(features, style)])[0]
+    def predict(self, features: ClipFeatures, style: np.ndarray, emotion: np.ndarray | None = None) -> np.ndarray:
+        return self.predict_many([(features, style, emotion)])[0]

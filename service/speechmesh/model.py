@@ -1,9 +1,13 @@
 """The joint audio-text model of Fan et al. 2022 (§3, §4.2.2), one config object and one module.
 
-    mel (T×128) ─ 4 dilated temporal convs (residual, LeakyReLU) ─┬─ concat one-hot style ─ FC 128 ─ H^a
+    mel (T×128) ─ 4 dilated temporal convs (residual, LeakyReLU) ─┬─ concat style, emotion ─ FC 128 ─ H^a
     word vectors (T×D) ─ FC 128 ─ LeakyReLU ─ FC 64 ─ LSTM 64 ──────────────────────────────────── H^l
     H^m = [H^a; 1] ⊗ [H^l; 1]   (129 × 65 = 8385 per frame)
-    H^m ─ FC 128 ─ BiLSTM 128 ─ BiLSTM 128 ─ FC out  (vertex offsets 3V, or basis weights K)
+    H^m ─ FC 128 ─ BiLSTM 128 ─ BiLSTM 128 ─ FC out  (vertex offsets 3V, or basis weights K)  ─┬─ + FC(emotion)
+
+The emotion input (a per-frame vector, not in the paper; ``cfg.n_emotions`` > 0) joins the style before the audio
+FC, so it can change how the words are articulated, and reaches the output through its own linear layer too,
+so its expression does not have to pass through the LSTMs' squashing.
 
 The FC on H^m is linear in each factor, so the exported graph contracts its weight (128 × 129 × 65) with the two
 factors instead of forming H^m (``OuterProductLinear``); the weights and their names are those of the plain FC.
@@ -60,9 +64,10 @@ class AudioEncoder(nn.Module):
             for d in cfg.conv_dilations
         )
         self.slope = cfg.leaky_slope
-        self.fc = nn.Linear(cfg.conv_channels + cfg.n_styles, cfg.audio_dim)
+        self.fc = nn.Linear(cfg.conv_channels + cfg.n_styles + cfg.n_emotions, cfg.audio_dim)
 
-    def forward(self, mel: torch.Tensor, style: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, mel: torch.Tensor, style: torch.Tensor, mask: torch.Tensor,
+                emotion: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
         m = mask.unsqueeze(-1)  # B × T × 1
         x = self.input(mel) * m  # B × T × C
         h = x.transpose(1, 2)  # B × C × T: Conv1d's layout
@@ -71,7 +76,8 @@ class AudioEncoder(nn.Module):
             h = (h + F.leaky_relu(conv(h), self.slope)) * mc  # B × C × T
         h = h.transpose(1, 2)  # B × T × C
         style_frames = style.unsqueeze(1).expand(-1, h.shape[1], -1)  # B × T × S
-        return self.fc(torch.cat([h, style_frames], dim=-1)) * m  # B × T × (C+S) → B × T × A
+        per_frame = [h, style_frames] if emotion is None else [h, style_frames, emotion]  # emotion: B × T × E
+        return self.fc(torch.cat(per_frame, dim=-1)) * m  # B × T × (C+S+E) → B × T × A
 
 
 class TextEncoder(nn.Module):
@@ -240,6 +246,10 @@ class JointAudioTextModel(nn.Module):
         self.text_encoder = TextEncoder(cfg) if cfg.modalities != "audio" else None
         self.fusion = make_fusion(cfg)
         self.decoder = Decoder(cfg)
+        # Starts at zero, so that a model warm-started from one without emotions begins as that model.
+        self.emotion_out = nn.Linear(cfg.n_emotions, cfg.output_dim, bias=False) if cfg.n_emotions else None
+        if self.emotion_out is not None:
+            nn.init.zeros_(self.emotion_out.weight)
 
     def forward(
         self,
@@ -248,17 +258,25 @@ class JointAudioTextModel(nn.Module):
         style: torch.Tensor,  # B × S, a one-hot or a convex mix
         lengths: torch.Tensor,  # B, int64: each sequence's frames
         text_present: torch.Tensor,  # B, 0 or 1
+        emotion: torch.Tensor | None = None,  # B × T × E, 0–1 (cfg.n_emotions > 0; None: neutral)
     ) -> torch.Tensor:
         """All inputs batch-first; ``text_present`` (B, 0 or 1) blanks H^l for requests without words."""
         mask = sequence_mask(lengths, mel.shape[1])  # B × T, 1 inside each sequence
+        if self.emotion_out is not None and emotion is None:
+            emotion = mel.new_zeros(*mel.shape[:2], self.emotion_out.in_features)
+        elif self.emotion_out is None:
+            emotion = None  # a model without the input ignores one
         h_audio = h_text = None
         if self.audio_encoder is not None:
             norm = (mel - self.mel_mean) / self.mel_std  # B × T × M
-            h_audio = self.audio_encoder(norm, style, mask)  # B × T × A
+            h_audio = self.audio_encoder(norm, style, mask, emotion)  # B × T × A
         if self.text_encoder is not None:
             h_text = self.text_encoder(text, mask) * text_present.view(-1, 1, 1)  # B × T × L
         fused = self.fusion(h_audio, h_text, style)  # B × T × F, or the tensor fusion's two factors
-        return self.decoder(fused, lengths, mask)  # B × T × O
+        out = self.decoder(fused, lengths, mask)  # B × T × O
+        if self.emotion_out is not None:
+            out = out + self.emotion_out(emotion) * mask.unsqueeze(-1)  # B × T × E → B × T × O
+        return out
 
     def set_mel_statistics(self, mean: torch.Tensor, std: torch.Tensor) -> None:
         self.mel_mean.copy_(mean)

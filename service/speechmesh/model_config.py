@@ -28,6 +28,7 @@ class ModelConfig:
     text_dim: int = 384  # per-frame text input: word vectors (GPT-2 small: 768), then phone_dim phone shares
     phone_dim: int = 0  # the last columns of the text input: phone identity and timing (text_features.PHONES)
     n_styles: int = 6  # one-hot speaking styles (the paper's six BIWI training subjects)
+    n_emotions: int = 0  # per-frame emotion input (emotion.EMOTIONS, 0–1 each); 0: a model without one
     output_dim: int = 52  # 3V for vertex offsets (BIWI: 70110), K for basis weights
     conv_channels: int = 128  # filters of each dilated temporal convolution (the paper's 128)
     conv_kernel: int = 3  # frames each convolution spans (odd, so that the output keeps the input's length)
@@ -53,6 +54,8 @@ class ModelConfig:
             value = getattr(self, name)
             if not _is_int(value) or value < 1:
                 problems.append(f"{name} must be a positive integer, got {value!r}")
+        if not _is_int(self.n_emotions) or self.n_emotions < 0:
+            problems.append(f"n_emotions must be a non-negative integer, got {self.n_emotions!r}")
         if not _is_int(self.phone_dim) or self.phone_dim < 0:
             problems.append(f"phone_dim must be a non-negative integer, got {self.phone_dim!r}")
         elif _is_int(self.text_dim) and self.phone_dim > self.text_dim:

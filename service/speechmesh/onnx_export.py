@@ -20,7 +20,7 @@ if TYPE_CHECKING:
 
     from .model import JointAudioTextModel
 
-INPUT_NAMES = ["mel", "text", "style", "lengths", "text_present"]
+INPUT_NAMES = ["mel", "text", "style", "lengths", "text_present", "emotion"]  # "emotion" only where n_emotions > 0
 OUTPUT_NAMES = ["output"]
 
 
@@ -28,13 +28,14 @@ def example_inputs(model: JointAudioTextModel, batch: int = 2, frames: int = 50)
     import torch
 
     cfg = model.cfg
-    return (
+    inputs = (
         torch.zeros(batch, frames, cfg.n_mels),
         torch.zeros(batch, frames, cfg.text_dim),
         torch.full((batch, cfg.n_styles), 1.0 / cfg.n_styles),
         torch.full((batch,), frames, dtype=torch.int64),
         torch.ones(batch),
     )
+    return (*inputs, torch.zeros(batch, frames, cfg.n_emotions)) if cfg.n_emotions else inputs
 
 
 def export_onnx(model_dir: str | Path, out: str | Path | None = None) -> Path:
@@ -56,8 +57,12 @@ def export_model(model: JointAudioTextModel, path: Path, contract_fusion: bool =
         "style": {0: "batch"},
         "lengths": {0: "batch"},
         "text_present": {0: "batch"},
+        "emotion": {0: "batch", 1: "frames"},
         "output": {0: "batch", 1: "frames"},
     }
+    inputs = example_inputs(model)
+    names = INPUT_NAMES[: len(inputs)]
+    dynamic = {k: v for k, v in dynamic.items() if k in names or k in OUTPUT_NAMES}
     fc_in = model.decoder.fc_in
     contract = getattr(fc_in, "contract_in_export", None)
     if contract is not None:
@@ -68,9 +73,9 @@ def export_model(model: JointAudioTextModel, path: Path, contract_fusion: bool =
             warnings.simplefilter("ignore")
             torch.onnx.export(
                 model,
-                example_inputs(model),
+                inputs,
                 str(path),
-                input_names=INPUT_NAMES,
+                input_names=names,
                 output_names=OUTPUT_NAMES,
                 dynamic_axes=dynamic,
                 opset_version=17,
@@ -106,6 +111,8 @@ class OnnxRunner:
         self.metadata: dict[str, str] = dict(self.session.get_modelmeta().custom_metadata_map)
         # Ablations drop an input the graph never reads (audio-only has no text), so feed only what it takes.
         self.inputs = {i.name for i in self.session.get_inputs()}
+        shapes = {i.name: i.shape for i in self.session.get_inputs()}
+        self.emotion_dim = int(shapes["emotion"][-1]) if "emotion" in shapes else 0
 
     def __call__(
         self,
@@ -114,13 +121,18 @@ class OnnxRunner:
         style: np.ndarray,
         lengths: np.ndarray,
         text_present: np.ndarray,
+        emotion: np.ndarray | None = None,
     ) -> np.ndarray:
+        """The network's output (B × T × O); ``emotion`` (B × T × 10) None: neutral, where the graph takes one."""
+        if emotion is None and "emotion" in self.inputs:
+            emotion = np.zeros((*mel.shape[:2], self.emotion_dim), np.float32)
         feeds = {
             "mel": mel.astype(np.float32),
             "text": text.astype(np.float32),
             "style": style.astype(np.float32),
             "lengths": lengths.astype(np.int64),
             "text_present": text_present.astype(np.float32),
+            "emotion": None if emotion is None else emotion.astype(np.float32),
         }
         return self.session.run(OUTPUT_NAMES, {k: v for k, v in feeds.items() if k in self.inputs})[0]
 

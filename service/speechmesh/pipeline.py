@@ -24,6 +24,7 @@ import numpy as np
 
 from .animation import Animation
 from .audio import DEFAULT_MAX_SECONDS, Audio, decode_audio
+from .emotion import AUTO, EmotionSource, EmotionSpec, EmotionTrack, check_strength, parse_emotion
 from .errors import ModelDirError, SpeechmeshError, UnknownStyleError
 from .face.template import Template
 from .features import ClipFeatures, extract_features
@@ -52,6 +53,8 @@ class AnimateRequest:
     transcribe: bool = True  # recognise speech when there is no transcript; False: audio-only
     blinks: bool = False  # add seeded, natural blinks (not predicted from speech)
     seed: int = 0
+    emotion: EmotionSpec = AUTO  # "auto" (read from the voice and words), "neutral", a name, a mix or time codes
+    emotion_strength: float = 1.0  # 0–1, scales every emotion weight
 
 
 @dataclass
@@ -61,6 +64,22 @@ class Prepared:
     features: ClipFeatures
     style: np.ndarray | str | None  # model: style vector; procedural: teacher style (name or mix)
     timings: dict[str, float] = field(default_factory=dict)
+    emotion: Emotion | None = None  # None only for Prepared made before emotions existed (tests)
+
+
+@dataclass(frozen=True)
+class Emotion:
+    """A request's emotion: the track (before strength), where it came from and its frames (T × 10, scaled)."""
+
+    track: EmotionTrack
+    source: EmotionSource
+    strength: float
+    frames: np.ndarray
+
+    def metadata(self, applied_by: str | None) -> dict:
+        """What the response reports, in the form a caller can send back as ``emotion``."""
+        return {"source": self.source, "strength": self.strength, "track": self.track.to_json(),
+                "applied_by": applied_by}  # fmt: skip
 
 
 @dataclass
@@ -164,8 +183,11 @@ class Pipeline:
             word_vectors=backend == "model",
             phone_features=backend == "model" and self.predictor.card.config.phone_dim > 0,
         )
+        t0 = time.perf_counter()
+        emotion = self._emotion(request, audio, features, fps)
+        timings = {"decode": decode_s, **features.timings, "emotion": time.perf_counter() - t0}
         request = replace(request, backend=backend)
-        return Prepared(request, audio, features, style, {"decode": decode_s, **features.timings})
+        return Prepared(request, audio, features, style, timings, emotion)
 
     def infer(self, batch: Sequence[Prepared]) -> list[np.ndarray]:
         """Backend outputs (T × D) for prepared requests; model requests run as one padded batch."""
@@ -173,7 +195,10 @@ class Pipeline:
         model_idx = [i for i, p in enumerate(batch) if p.request.backend == "model"]
         if model_idx:
             t0 = time.perf_counter()
-            results = self.predictor.predict_many([(batch[i].features, batch[i].style) for i in model_idx])
+            takes = self.predictor.n_emotions > 0  # else the rig's expression is added in finish_frames
+            results = self.predictor.predict_many(
+                [(batch[i].features, batch[i].style, _frames(batch[i]) if takes else None) for i in model_idx]
+            )
             seconds = time.perf_counter() - t0
             for i, out in zip(model_idx, results, strict=True):
                 outputs[i] = out
@@ -184,7 +209,8 @@ class Pipeline:
                 from .teacher.rig import teacher_weights
 
                 t0 = time.perf_counter()
-                outputs[i] = teacher_weights(p.audio, p.features.words, p.features.phones, self.fps, p.style)
+                outputs[i] = teacher_weights(p.audio, p.features.words, p.features.phones, self.fps, p.style,
+                                             emotion=_frames(p))  # fmt: skip
                 p.timings["procedural"] = time.perf_counter() - t0
         return outputs  # type: ignore[return-value]
 
@@ -198,9 +224,10 @@ class Pipeline:
             from .face.arkit import ARKIT_BLENDSHAPES
 
             model_id, fps, space, names = "procedural", self.fps, "weights", list(ARKIT_BLENDSHAPES)
+        rig_emotion = request.backend == "model" and self.predictor.n_emotions == 0
         frames = self.finish_frames(output, backend=request.backend, space=space, names=names, phones=features.phones,
                                     duration=prepared.audio.duration, fps=fps, blinks=request.blinks,
-                                    seed=request.seed)  # fmt: skip
+                                    seed=request.seed, emotion=_frames(prepared) if rig_emotion else None)  # fmt: skip
         weights, offsets = frames.weights, frames.offsets
         metadata = {
             "backend": request.backend,
@@ -213,6 +240,9 @@ class Pipeline:
             "timings": prepared.timings,
             "bilabials_closed": frames.bilabials_closed,
         }
+        if prepared.emotion is not None:
+            applied = self._emotion_applied_by(request.backend, space, prepared.emotion)
+            metadata["emotion"] = prepared.emotion.metadata(applied)
         return Animation(
             fps=fps,
             duration=prepared.audio.duration,
@@ -227,17 +257,24 @@ class Pipeline:
 
     def finish_frames(self, output: np.ndarray, *, backend: str, space: str, names: Sequence[str],
                       phones: Sequence[Phone], duration: float, fps: float, blinks: bool = False, seed: int = 0,
-                      count_span: tuple[float, float] | None = None) -> Frames:  # fmt: skip
+                      count_span: tuple[float, float] | None = None,
+                      emotion: np.ndarray | None = None) -> Frames:  # fmt: skip
         """A backend's raw output (T × D) as final frames: the one finishing step of offline requests (``finish``)
         and of every window of a stream (the gRPC front end), so both give the same numbers.
 
         Weights are clipped to [0, 1]; the model's get the lips shut over the bilabials of ``phones`` (when
         ``close_bilabials``) and, when asked, seeded blinks. Offsets come back as T × V × 3. ``count_span``:
         count only the closures whose middle lies in it (seconds; a stream window's emitted frames).
+        ``emotion`` (T × 10): add the rig's expressions (for a model without the emotion input), before the lips
+        are shut, so the closures hold.
         """
         if space != "weights":
             return Frames(None, output.reshape(output.shape[0], -1, 3).astype(np.float32))
         weights = np.clip(output, 0.0, 1.0).astype(np.float32)
+        if emotion is not None and emotion.any():
+            from .teacher.expressions import apply_emotion
+
+            weights = apply_emotion(weights, names, emotion)
         closed = 0
         if backend == "model" and self.settings.close_bilabials:
             from .teacher.constraints import close_lips_at_bilabials
@@ -254,6 +291,32 @@ class Pipeline:
         return self.finish(prepared, self.infer([prepared])[0])
 
     # --- helpers -------------------------------------------------------------------------------------------
+
+    @staticmethod
+    def _emotion(request: AnimateRequest, audio: Audio, features: ClipFeatures, fps: float) -> Emotion:
+        """The request's emotion as frames at the backend's rate; ``auto`` reads it from the voice and words."""
+        strength = check_strength(request.emotion_strength)
+        track = parse_emotion(request.emotion, audio.duration)
+        source: EmotionSource = "request"
+        if track == AUTO:
+            from .emotion_auto import infer_emotion
+
+            track = infer_emotion(audio, features.words, features.phones, features.mel, fps)
+            source = "auto"
+        elif track.is_neutral:
+            source = "neutral"
+        return Emotion(track, source, strength, track.frames(features.n_frames, fps, strength))
+
+    def _emotion_applied_by(self, backend: str, space: str, emotion: Emotion) -> str | None:
+        """Who drew the emotion: the network (its emotion input), the rig (its expressions on the output), or
+        nobody (neutral, or a vertex-space model, which has no ARKit channels to put an expression on)."""
+        if emotion.track.is_neutral or emotion.strength == 0:
+            return None
+        if backend == "procedural":
+            return "rig"
+        if self.predictor.n_emotions > 0:
+            return "network"
+        return "rig" if space == "weights" else None
 
     @staticmethod
     def _words(words: str | Sequence | None, duration: float) -> list[Word] | None:
@@ -281,3 +344,9 @@ class Pipeline:
         if not blended:
             raise UnknownStyleError("teacher styles cannot be mixed")
         return replace(base, **blended)
+
+
+def _frames(prepared: Prepared) -> np.ndarray | None:
+    """The emotion frames of a prepared request (None: neutral)."""
+    e = prepared.emotion
+    return None if e is None or not e.frames.any() else e.frames

@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from .audio import decode_audio
 from .datasets import Dataset, Example, load_datasets, load_target
+from .emotion import N_EMOTIONS
 from .errors import DatasetError
 from .features import ClipFeatures, cache_key, extract_features, load_features, save_features
 from .inference import BatchInputs, collate
@@ -65,6 +66,10 @@ class TrainSettings:
     # Start from this model directory's weights (warm start): layers of the same shape are copied, new
     # text-input columns start at zero, and a new style starts as the mean of the old ones.
     init_from: str | None = None
+    # The share of training clips given a sampled emotion (``sample_emotion_frames``): their targets get its
+    # expression (teacher/expressions.py, the teacher's own rendering) and the network its emotion input, so the
+    # model learns to obey one. 0: a model without the emotion input. Needs ARKit-weight targets.
+    emotion_share: float = 0.0
 
     def __post_init__(self) -> None:
         if "text_dropout" in self.model:  # where settings files before the split put it
@@ -74,6 +79,9 @@ class TrainSettings:
         dropout = self.text_dropout
         if isinstance(dropout, bool) or not isinstance(dropout, (int, float)) or not 0 <= dropout < 1:
             raise ValueError(f"text_dropout must be a probability in [0, 1), got {dropout!r}.")
+        share = self.emotion_share
+        if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0 <= share <= 1:
+            raise ValueError(f"emotion_share must be a probability in [0, 1], got {share!r}.")
 
     @classmethod
     def from_file(cls, path: str | Path, **overrides: object) -> TrainSettings:
@@ -142,7 +150,47 @@ def trim(f: ClipFeatures, n: int) -> ClipFeatures:
 
 
 def to_tensors(batch: BatchInputs) -> tuple[torch.Tensor, ...]:
-    return tuple(torch.from_numpy(a) for a in (batch.mel, batch.text, batch.style, batch.lengths, batch.text_present))
+    arrays = (batch.mel, batch.text, batch.style, batch.lengths, batch.text_present)
+    return tuple(torch.from_numpy(a) for a in (arrays if batch.emotion is None else (*arrays, batch.emotion)))
+
+
+def sample_emotion_frames(n_frames: int, fps: float, rng: np.random.Generator) -> np.ndarray:
+    """A random emotion input for one training clip (n_frames × 10), covering what callers send: half the clips
+    one emotion held throughout, a quarter a mix of two, a quarter a time-coded change between two or three."""
+    from .emotion import N_EMOTIONS, EmotionTrack
+
+    def mix(k: int) -> np.ndarray:
+        vec = np.zeros(N_EMOTIONS)
+        vec[rng.choice(N_EMOTIONS, size=k, replace=False)] = rng.uniform(0.25, 1.0, size=k)
+        return vec
+
+    draw = rng.random()
+    if draw < 0.75:
+        return EmotionTrack.constant(mix(1 if draw < 0.5 else 2)).frames(n_frames, fps)
+    duration = n_frames / fps
+    keys = int(rng.integers(2, 4))
+    times = np.sort(rng.uniform(0.0, duration, size=keys))
+    values = np.stack([mix(1) if rng.random() < 0.8 else np.zeros(N_EMOTIONS) for _ in range(keys)])
+    return EmotionTrack(times, values).frames(n_frames, fps)
+
+
+def emotion_batch(items: Sequence[Prepared], names: Sequence[str], share: float,
+                  rng: np.random.Generator, fps: float) -> tuple[list[np.ndarray], list[Prepared]]:  # fmt: skip
+    """Each item's emotion input (zeros: neutral) and its item with the expression added to the target, for the
+    ``share`` of items that get a sampled emotion (``TrainSettings.emotion_share``)."""
+    from .teacher.expressions import apply_emotion
+
+    emotions, out = [], []
+    for p in items:
+        n = p.target.shape[0]
+        if rng.random() < share:
+            frames = sample_emotion_frames(n, fps, rng)
+            p = replace(p, target=apply_emotion(p.target, names, frames))
+        else:
+            frames = np.zeros((n, N_EMOTIONS), np.float32)
+        emotions.append(frames)
+        out.append(p)
+    return emotions, out
 
 
 def padded_targets(items: Sequence[Prepared]) -> torch.Tensor:
@@ -218,7 +266,7 @@ def warm_start(model: JointAudioTextModel, styles: Sequence[str], model_dir: Pat
     Same-shaped tensors are copied, mel statistics included (the weights expect them). The text input may
     have grown at its end (phone shares added): old columns are copied, new ones start at 0, so the warm model
     begins as the old one. The style columns of the audio FC are matched by name; a new style starts as the
-    mean of the old ones.
+    mean of the old ones; emotion columns (and the emotion output layer) the old model lacks start at 0.
     """
     from safetensors.torch import load_file
 
@@ -240,13 +288,17 @@ def warm_start(model: JointAudioTextModel, styles: Sequence[str], model_dir: Pat
     fc = new.get("audio_encoder.fc.weight")
     if fc is not None and "audio_encoder.fc.weight" in old:
         src, n_old = old["audio_encoder.fc.weight"], len(old_card.styles)
-        channels = src.shape[1] - n_old
-        if channels == fc.shape[1] - len(styles) and src.shape[0] == fc.shape[0]:
+        old_emotions, new_emotions = old_card.config.n_emotions, model.cfg.n_emotions
+        channels = src.shape[1] - n_old - old_emotions
+        if channels == fc.shape[1] - len(styles) - new_emotions and src.shape[0] == fc.shape[0]:
+            fc.zero_()
             fc[:, :channels] = src[:, :channels]
-            mean = src[:, channels:].mean(dim=1)
+            mean = src[:, channels : channels + n_old].mean(dim=1)
             for j, style in enumerate(styles):
                 i = old_card.styles.index(style) if style in old_card.styles else None
                 fc[:, channels + j] = src[:, channels + i] if i is not None else mean
+            if old_emotions == new_emotions:
+                fc[:, channels + len(styles) :] = src[:, channels + n_old :]
             copied += 1
     return f"{copied} tensors copied, {len(widened)} widened ({', '.join(widened) or 'none'})"
 
@@ -300,12 +352,18 @@ def train(
     styles = dataset.subjects("train")
     text_info = text_model_info(settings.text_model)
     phone_dim = len(PHONES) if settings.phone_features else 0
+    if settings.emotion_share and not {"jawOpen", "mouthClose"} <= set(dataset.basis_names):
+        raise DatasetError(
+            f"emotion_share needs ARKit-weight targets (jawOpen, mouthClose, ...); {dataset_spec} has "
+            f"{dataset.output_space} targets. Set emotion_share to 0."
+        )
     cfg = ModelConfig.from_dict(
         {
             **settings.model,
             "text_dim": text_info.dim + phone_dim,
             "phone_dim": phone_dim,
             "n_styles": len(styles),
+            "n_emotions": N_EMOTIONS if settings.emotion_share else 0,
             "output_dim": dataset.output_dim,
         }
     )
@@ -358,13 +416,20 @@ def train(
         model.train()
         order = rng.permutation(len(train_items))
         drop = rng.random(len(train_items)) < settings.text_dropout
+        emotion_rng = np.random.default_rng([settings.seed, epoch])  # per epoch, so a resumed run draws the same
         losses = []
         bar = tqdm(range(0, len(order), settings.batch_size), desc=f"epoch {epoch}/{settings.epochs}",
                    unit="batch", file=sys.stderr, leave=False)  # fmt: skip
         for start in bar:
             idx = order[start : start + settings.batch_size]
             items = [train_items[i] for i in idx]
-            batch = collate([(p.features, s) for p, s in items])
+            if cfg.n_emotions:
+                emotions, prepared = emotion_batch([p for p, _ in items], dataset.basis_names,
+                                                   settings.emotion_share, emotion_rng, settings.fps)  # fmt: skip
+                items = [(p, s) for p, (_, s) in zip(prepared, items, strict=True)]
+                batch = collate([(p.features, s, e) for (p, s), e in zip(items, emotions, strict=True)])
+            else:
+                batch = collate([(p.features, s) for p, s in items])
             batch.text_present = batch.text_present * (~drop[idx]).astype(np.float32)
             pred = model(*to_tensors(batch))
             target = padded_targets([p for p, _ in items])
@@ -425,6 +490,7 @@ def training_summary(spec: str, settings: TrainSettings, train_items, val_items,
         "lip_gap_weight": settings.lip_gap_weight,
         "phone_features": settings.phone_features,
         "closure_weight": settings.closure_weight,
+        "emotion_share": settings.emotion_share,
         "init_from": settings.init_from,
         "seed": settings.seed,
         "history": state["history"],

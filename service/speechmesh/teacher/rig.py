@@ -26,6 +26,7 @@ from ..errors import InvalidWordsError
 from ..face.arkit import ARKIT_BLENDSHAPES
 from ..words import Phone, Word
 from .constraints import shut_lips
+from .expressions import apply_emotion
 from .lower_face import frame_times, lower_face
 from .styles import TeacherStyle, resolve_style
 from .upper_face import affect_tracks, upper_face_weights
@@ -50,11 +51,14 @@ def teacher_weights(
     phones: Sequence[Phone],
     fps: float = 25.0,
     style: str | TeacherStyle = "neutral",
+    emotion: np.ndarray | None = None,
 ) -> np.ndarray:
     """T × 52 float32 ARKit weights in [0, 1] (``ARKIT_BLENDSHAPES`` order), T = frame_count(audio.duration, fps).
 
     ``phones`` (ARPAbet, stress digits allowed) drive the mouth; ``words`` drive affect and emphasis. Either may
     be empty: without phones the mouth follows loudness alone (an open-vowel shape on loud stretches).
+    ``emotion`` (T × 10, ``emotion.EMOTIONS``, 0–1; None: neutral) adds each emotion's expression
+    (``expressions.apply_emotion``), the speech's lip closures kept.
     Raises InvalidWordsError for words or phones with non-finite or reversed times, UnknownStyleError for an
     unknown style and ValueError for a non-positive fps.
     """
@@ -71,7 +75,8 @@ def teacher_weights(
     out = np.zeros((n_frames, len(ARKIT_BLENDSHAPES)), dtype=np.float64)
     _lower(out, phones, audio.duration, fps, st, envelope)
     _upper(out, audio, words, phones, times, level_db, fps, st)
-    return np.clip(out, 0.0, 1.0).astype(np.float32)
+    weights = np.clip(out, 0.0, 1.0).astype(np.float32)
+    return weights if emotion is None else apply_emotion(weights, ARKIT_BLENDSHAPES, emotion)
 
 
 def loudness_gain(envelope: np.ndarray) -> np.ndarray:
