@@ -31,10 +31,10 @@ from .words import Phone, Word
 
 # Read-speech norms of the four cues (median, robust spread), from benchmarks/emotion_calibration.py.
 VOICE_NORMS: dict[str, tuple[float, float]] = {
-    "pitch_range": (5.0, 2.0),  # semitones
-    "loudness_range": (18.0, 4.0),  # dB
-    "effort": (-14.0, 4.0),  # dB of the voiced spectrum above 1 kHz against below
-    "rate": (4.5, 1.2),  # vowels per second
+    "pitch_range": (7.5, 2.9),  # semitones
+    "loudness_range": (20.9, 3.8),  # dB
+    "effort": (-17.6, 5.2),  # dB of the voiced spectrum above 1 kHz against below
+    "rate": (4.4, 0.84),  # vowels per second
 }
 CUE_WEIGHTS: dict[str, float] = {"pitch_range": 0.3, "loudness_range": 0.2, "effort": 0.35, "rate": 0.15}
 AROUSAL_SCALE = 1.5  # z-units of the weighted cues that make arousal ±0.76 (tanh)

@@ -27,7 +27,8 @@ def parity_check(model_dir: str | Path, onnx_path: str | Path, frames: tuple[int
         style=np.full((len(frames), cfg.n_styles), 1.0 / cfg.n_styles, np.float32),
         lengths=np.array(frames, np.int64),
         text_present=np.ones(len(frames), np.float32),
+        emotion=rng.uniform(0, 1, (len(frames), t, cfg.n_emotions)).astype(np.float32) if cfg.n_emotions else None,
     )
     ref = run_torch(model, batch)
-    got = OnnxRunner(onnx_path)(batch.mel, batch.text, batch.style, batch.lengths, batch.text_present)
+    got = OnnxRunner(onnx_path)(batch.mel, batch.text, batch.style, batch.lengths, batch.text_present, batch.emotion)
     return float(np.abs(ref - got).max())
