@@ -188,10 +188,72 @@ def test_what_speechmesh_cannot_honour_is_named_in_a_warning(nv, served):
     audio, rate = pcm16(SHORT[0])
     header = nv.AudioStreamHeader()
     header.face_params.float_params["faceMaskLevel"] = 0.6
-    header.emotion_params.beginning_emotion["joy"] = 1.0
+    header.emotion_params.beginning_emotion["joy"] = 1.0  # applied: not named
+    header.emotion_post_processing_params.emotion_contrast = 2.0  # still ignored
     *_, status = parse(call(nv, served[0], a2f_messages(nv, audio, rate, header=header)))
     assert status.code == nv.Status.Code.Value("WARNING")
-    assert "faceMaskLevel" in status.message and "emotion" in status.message
+    assert "faceMaskLevel" in status.message and "emotion_contrast" in status.message
+    assert "beginning" not in status.message and "time-coded" not in status.message
+
+
+SMILE = [ARKIT_BLENDSHAPES.index(n) for n in ("mouthSmileLeft", "mouthSmileRight", "cheekSquintLeft",
+                                              "cheekSquintRight")]  # fmt: skip
+
+
+def with_time_codes(nv, messages, codes):
+    """A2F-3D messages with ``codes`` ((time_code, {name: weight}), ...) in the first audio chunk."""
+    first = True
+    for message in messages:
+        if first and message.WhichOneof("stream_part") == "audio_with_emotion":
+            for t, mix in codes:
+                message.audio_with_emotion.emotions.add(time_code=t, emotion=mix)
+            first = False
+        yield message
+
+
+def test_a2f_emotions_drive_the_face(nv, served):
+    """beginning_emotion from the start, time codes from their time on, emotion_strength scales: A2F-3D's ten
+    names are speechmesh's; what was applied is no longer named in a WARNING."""
+    audio, rate = pcm16(GOFORWARD[0])
+    neutral_header = nv.AudioStreamHeader()
+    neutral_header.emotion_params.beginning_emotion["neutral"] = 1.0
+    _, neutral, *_, status = parse(call(nv, served[1], a2f_messages(nv, audio, rate, header=neutral_header)))
+    assert status.code == nv.Status.Code.Value("SUCCESS")
+
+    joy_header = nv.AudioStreamHeader()
+    joy_header.emotion_params.beginning_emotion["joy"] = 1.0
+    _, joy, *_, status = parse(call(nv, served[1], a2f_messages(nv, audio, rate, header=joy_header)))
+    assert status.code == nv.Status.Code.Value("SUCCESS"), status.message
+    assert joy[:, SMILE].mean() > neutral[:, SMILE].mean() + 0.1
+    joy_header.emotion_post_processing_params.emotion_strength = 0.5
+    _, half, *_ = parse(call(nv, served[1], a2f_messages(nv, audio, rate, header=joy_header)))
+    assert neutral[:, SMILE].mean() < half[:, SMILE].mean() < joy[:, SMILE].mean()
+
+    coded = nv.AudioStreamHeader()
+    coded.emotion_params.beginning_emotion["neutral"] = 1.0
+    coded.emotion_params.live_transition_time = 0.1
+    messages = with_time_codes(nv, a2f_messages(nv, audio, rate, header=coded), [(1.5, {"joy": 1.0})])
+    _, timed, *_, status = parse(call(nv, served[1], messages))
+    assert status.code == nv.Status.Code.Value("SUCCESS"), status.message
+    before, after = int(1.5 * 25), int(np.ceil(1.6 * 25))
+    np.testing.assert_allclose(timed[:before], neutral[:before], atol=1e-6)  # nothing before the time code
+    np.testing.assert_allclose(timed[after:], joy[after:], atol=1e-5)  # joy in full after its transition
+
+    coded.emotion_post_processing_params.enable_preferred_emotion = False  # A2F-3D: its own reading only
+    messages = with_time_codes(nv, a2f_messages(nv, audio, rate, header=coded), [(1.5, {"joy": 1.0})])
+    *_, status = parse(call(nv, served[1], messages))
+    assert status.code == nv.Status.Code.Value("WARNING") and "enable_preferred_emotion" in status.message
+
+
+def test_bad_a2f_emotions_end_with_an_error_status(nv, served):
+    audio, rate = pcm16(SHORT[0])
+    header = nv.AudioStreamHeader()
+    header.emotion_params.beginning_emotion["rage"] = 1.0
+    code, details = _error(nv, served[1], a2f_messages(nv, audio, rate, header=header))
+    assert code == grpc.StatusCode.INVALID_ARGUMENT and "unknown emotion 'rage'" in details
+    messages = with_time_codes(nv, a2f_messages(nv, audio, rate), [(0.8, {"joy": 1.0}), (0.4, {"fear": 1.0})])
+    code, details = _error(nv, served[1], messages)
+    assert code == grpc.StatusCode.INVALID_ARGUMENT and "emotion time codes in increasing time" in details
 
 
 def _error(nv, channel, messages):

@@ -301,3 +301,25 @@ def test_async_stream_from_an_async_generator_at_real_time_pace(server):
     assert len(frames) == stream.status.frame_count > 0
     # paced like a microphone: frames arrive while the audio is still being sent, not all at the end
     assert frames[-1].received - frames[0].received > 0.3
+
+
+def test_grpc_emotion_arguments_and_emotion_events(grpc_client):
+    from speechmesh_client import emotion_event
+
+    path, text, _ = SHORT
+    smile = [r for r, n in enumerate(grpc_client.animate(path, text=text).blendshape_names) if "Smile" in n]
+    neutral = grpc_client.animate(path, text=text, emotion="neutral")
+    joy = grpc_client.animate(path, text=text, emotion={"joy": 1.0}, emotion_strength=0.5)
+    assert neutral.emotion["source"] == "neutral" and joy.emotion["strength"] == 0.5
+    assert joy.emotion["track"] == [{"time": 0.0, "emotion": {"joy": 1.0}}] and joy.emotion["applied_by"] == "rig"
+    assert joy.weights[:, smile].mean() > neutral.weights[:, smile].mean() + 0.05
+    coded = grpc_client.animate(path, text=text, emotion=[{"time": 0.0, "emotion": "sadness"}])
+    assert coded.emotion["track"] == [{"time": 0.0, "emotion": {"sadness": 1.0}}]
+
+    pcm = read_wav(path)
+    items = [emotion_event(0.6, {"joy": 0.8}, transition_seconds=0.1), *chunks(pcm, 0.05)]
+    result = grpc_client.stream_animate(items, sample_rate=pcm.sample_rate, emotion="neutral").collect()
+    assert [k["time"] for k in result.status.emotion["track"]] == pytest.approx([0.0, 0.6, 0.7])
+    assert result.status.emotion["track"][-1]["emotion"] == pytest.approx({"joy": 0.8})
+    with pytest.raises(InvalidRequestError, match="unknown emotion"):
+        grpc_client.animate(path, text=text, emotion="rage")

@@ -37,6 +37,9 @@ def pcm(path) -> tuple[bytes, int]:
 
 
 def requests(audio: bytes, rate: int, chunk_s: float = 0.02, pace: float = 0.0, events=(), **config):
+    # neutral unless asked: these tests compare the speech; auto mode reads a stream's voice as it goes, not as
+    # offline does, and its parity (the stream's reads sent offline as time codes) is in test_grpc_emotion.py
+    config.setdefault("emotion", "neutral")
     yield pb2.StreamAnimateRequest(config=pb2.StreamConfig(sample_rate=rate, encoding=pb2.AUDIO_ENCODING_PCM16,
                                                            **config))  # fmt: skip
     step = max(2, int(chunk_s * rate) * 2)
@@ -67,7 +70,9 @@ def collect(responses):
 
 
 def offline(stub, clip, **fields):
-    """Animate the whole clip at once; without words, from the audio alone (a stream never transcribes)."""
+    """Animate the whole clip at once; without words, from the audio alone (a stream never transcribes); neutral
+    unless asked, as ``requests``."""
+    fields.setdefault("emotion", "neutral")
     request = pb2.AnimateRequest(audio=clip[0].read_bytes(), content=pb2.CONTENT_WEIGHTS, transcribe=False, **fields)
     r = stub.Animate(request, timeout=60)
     return array(r.weights), r

@@ -20,8 +20,9 @@ def speech_clips() -> list[tuple[Path, str, float]]:
     return sorted(clips, key=lambda c: c[2])
 
 
-def make_model_dir(path: Path, seed: int = 0) -> Path:
-    """An untrained network with the paper's dimensions in ARKit weight space, exported to ONNX.
+def make_model_dir(path: Path, seed: int = 0, n_emotions: int = 0) -> Path:
+    """An untrained network with the paper's dimensions in ARKit weight space, exported to ONNX (``n_emotions``:
+    with the emotion input).
 
     The server is what is under test, not the model's quality: its cost and shapes are the real model's.
     """
@@ -33,8 +34,10 @@ def make_model_dir(path: Path, seed: int = 0) -> Path:
     from speechmesh.onnx_export import export_onnx
 
     torch.manual_seed(seed)
-    cfg = ModelConfig(n_styles=len(STYLES), output_dim=len(ARKIT_BLENDSHAPES))
+    cfg = ModelConfig(n_styles=len(STYLES), output_dim=len(ARKIT_BLENDSHAPES), n_emotions=n_emotions)
     model = JointAudioTextModel(cfg)
+    if model.emotion_out is not None:  # trained, this path carries the expressions; untrained, make it visible
+        torch.nn.init.normal_(model.emotion_out.weight, std=0.2)
     model.set_mel_statistics(torch.full((128,), -45.0), torch.full((128,), 20.0))
     card = ModelCard(id="server-test", config=cfg, fps=25.0, output_space="weights",
                      basis_names=list(ARKIT_BLENDSHAPES), styles=list(STYLES))  # fmt: skip

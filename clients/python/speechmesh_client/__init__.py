@@ -28,9 +28,9 @@ __all__ = [
     "AnimationResult", "ApiError", "AsyncGrpcClient", "AsyncRestClient", "AudioFormatError", "AuthenticationError",
     "DeadlineExceededError", "Frame", "GrpcClient", "InvalidRequestError", "NotesOmittedWarning", "PcmAudio", "RestClient",
     "ServerBusyError", "ServerError", "SpeechmeshClientError", "StreamHeader", "StreamStatus", "TransportError",
-    "UnavailableError", "Word", "chunks", "read_wav",
+    "UnavailableError", "Word", "chunks", "emotion_event", "read_wav",
 ]  # fmt: skip
-_GRPC = ("GrpcClient", "AsyncGrpcClient", "FrameStream", "AsyncFrameStream", "StreamResult")
+_GRPC = ("GrpcClient", "AsyncGrpcClient", "FrameStream", "AsyncFrameStream", "StreamResult", "emotion_event")
 
 
 def __getattr__(name: str) -> Any:

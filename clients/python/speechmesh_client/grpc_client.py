@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import importlib
+import json
 import os
 import time
 from collections import deque
@@ -79,16 +80,52 @@ def _words(pb2: ModuleType, words: Any) -> list[Any]:
     return [pb2.Word(word=w.word, start=w.start, end=w.end) for w in as_words(words)]
 
 
+EmotionInput = str | Mapping[str, float] | Iterable[Mapping[str, Any]] | None
+
+
+def emotion_text(emotion: EmotionInput) -> str:
+    """An emotion as the proto's string: a name as it is, a mix or a list of time codes as JSON ("": auto)."""
+    if emotion is None:
+        return ""
+    if isinstance(emotion, str):
+        return emotion
+    return json.dumps(dict(emotion) if isinstance(emotion, Mapping) else list(emotion))
+
+
+def emotion_dict(info: Any) -> dict[str, Any] | None:
+    """An EmotionInfo as the REST metadata's ``emotion`` (None when the server sent none)."""
+    if not info.source:
+        return None
+    track = [{"time": k.time, "emotion": dict(k.emotion)} for k in info.track]
+    return {"source": info.source, "strength": info.strength, "track": track, "applied_by": info.applied_by or None}
+
+
+def emotion_event(time: float, emotion: str | Mapping[str, float], transition_seconds: float | None = None) -> Any:
+    """A stream item that sets the emotion from ``time`` on (seconds from the stream's start): a name or a mix of
+    name → 0..1, reached over ``transition_seconds`` (None: the server's 0.2 s). Put it among the audio chunks."""
+    pb2, _ = stubs()
+    mix = {emotion: 1.0} if isinstance(emotion, str) else {str(k): float(v) for k, v in emotion.items()}
+    event = pb2.EmotionEvent(time=float(time), emotion=mix)
+    if transition_seconds is not None:
+        event.transition_seconds = float(transition_seconds)
+    return pb2.StreamAnimateRequest(emotion=event)
+
+
 def animate_request(audio: AudioInput, *, text: str | None = None, words: Any = None, style: StyleInput = None,
                     format: str | None = None, content: str | None = None, backend: str | None = None,
-                    transcribe: bool | None = None, blinks: bool | None = None, seed: int | None = None) -> Any:  # fmt: skip
-    """An ``AnimateRequest``; ``format`` None asks for the raw arrays (no file)."""
+                    transcribe: bool | None = None, blinks: bool | None = None, seed: int | None = None,
+                    emotion: EmotionInput = None, emotion_strength: float | None = None) -> Any:  # fmt: skip
+    """An ``AnimateRequest``; ``format`` None asks for the raw arrays (no file). ``emotion``: "auto" (None, the
+    server's default), "neutral", a name, a mix {name: 0..1} or a list of time codes [{"time", "emotion"}]."""
     pb2, _ = stubs()
     request = pb2.AnimateRequest(
         audio=read_audio(audio)[0], text=text or "", words=_words(pb2, words), style=_style(pb2, style),
         content=_enum(pb2, "Content", "CONTENT", content), format=(format or "").lower().lstrip("."),
         backend=_enum(pb2, "Backend", "BACKEND", backend), blinks=bool(blinks), seed=int(seed or 0),
+        emotion=emotion_text(emotion),
     )  # fmt: skip
+    if emotion_strength is not None:  # unset: 1
+        request.emotion_strength = float(emotion_strength)
     if transcribe is not None:  # unset: the server's default (true), as over REST
         request.transcribe = transcribe
     return request
@@ -96,19 +133,24 @@ def animate_request(audio: AudioInput, *, text: str | None = None, words: Any = 
 
 def stream_config(*, sample_rate: int, encoding: str = PCM16, channels: int = 1, style: StyleInput = None,
                   content: str | None = None, text: str | None = None, words: Any = None, backend: str | None = None,
-                  lookahead_seconds: float | None = None) -> Any:  # fmt: skip
+                  lookahead_seconds: float | None = None, emotion: EmotionInput = None,
+                  emotion_strength: float | None = None) -> Any:  # fmt: skip
     pb2, _ = stubs()
     enc = {PCM16: pb2.AUDIO_ENCODING_PCM16, FLOAT32: pb2.AUDIO_ENCODING_FLOAT32}.get(encoding)
     if enc is None:
         raise ValueError(f"encoding must be {PCM16!r} or {FLOAT32!r}, not {encoding!r}")
-    return pb2.StreamConfig(sample_rate=int(sample_rate), encoding=enc, channels=int(channels), style=_style(pb2, style),
-                            content=_enum(pb2, "Content", "CONTENT", content), text=text or "",
-                            words=_words(pb2, words), backend=_enum(pb2, "Backend", "BACKEND", backend),
-                            lookahead_seconds=float(lookahead_seconds or 0.0))  # fmt: skip
+    config = pb2.StreamConfig(sample_rate=int(sample_rate), encoding=enc, channels=int(channels), style=_style(pb2, style),
+                              content=_enum(pb2, "Content", "CONTENT", content), text=text or "",
+                              words=_words(pb2, words), backend=_enum(pb2, "Backend", "BACKEND", backend),
+                              lookahead_seconds=float(lookahead_seconds or 0.0), emotion=emotion_text(emotion))  # fmt: skip
+    if emotion_strength is not None:
+        config.emotion_strength = float(emotion_strength)
+    return config
 
 
 def _request(pb2: ModuleType, item: Any) -> Any:
-    """A stream item as a request: bytes are audio, a list of words (or one Word) a word event."""
+    """A stream item as a request: bytes are audio, a list of words (or one Word) a word event, and a request
+    (e.g. ``emotion_event(...)``) goes as it is."""
     if isinstance(item, (bytes, bytearray, memoryview)):
         return pb2.StreamAnimateRequest(audio=pb2.AudioChunk(data=bytes(item)))
     if isinstance(item, pb2.StreamAnimateRequest):
@@ -149,7 +191,7 @@ def result_from_response(response: Any, format: str | None, content: str | None 
         words=[Word(w.word, w.start, w.end) for w in info.words], notes=list(info.notes), model_id=info.model_id,
         backend=info.backend, word_source=WORD_SOURCES.get(info.word_source, ""), request_id=info.request_id,
         template_id=info.template_id, vertex_count=info.vertex_count, format=format,
-        bilabials_closed=info.bilabials_closed,
+        bilabials_closed=info.bilabials_closed, emotion=emotion_dict(info.emotion),
     )  # fmt: skip
     content = content or "all"
     result.weights = _array(response.weights) if response.HasField("weights") else None
@@ -177,7 +219,8 @@ def status_from(msg: Any) -> StreamStatus:
     return StreamStatus(frame_count=msg.frame_count, audio_seconds=msg.audio_seconds,
                         processing_seconds=msg.processing_seconds, first_frame_latency=msg.first_frame_latency,
                         windows=msg.windows, words=[Word(w.word, w.start, w.end) for w in msg.words],
-                        notes=list(msg.notes), bilabials_closed=msg.bilabials_closed)  # fmt: skip
+                        notes=list(msg.notes), bilabials_closed=msg.bilabials_closed,
+                        emotion=emotion_dict(msg.emotion))  # fmt: skip
 
 
 def frames_from(batch: Any, received: float) -> list[Frame]:
@@ -375,10 +418,12 @@ class GrpcClient:
     def animate(self, audio: AudioInput, *, text: str | None = None, words: Any = None, style: StyleInput = None,
                 format: str | None = None, content: str | None = None, backend: str | None = None,
                 transcribe: bool | None = None, blinks: bool | None = None, seed: int | None = None,
+                emotion: EmotionInput = None, emotion_strength: float | None = None,
                 timeout: float | None = None) -> AnimationResult:  # fmt: skip
         """As ``RestClient.animate``; ``format`` None returns the raw arrays without a file."""
         request = animate_request(audio, text=text, words=words, style=style, format=format, content=content,
-                                  backend=backend, transcribe=transcribe, blinks=blinks, seed=seed)  # fmt: skip
+                                  backend=backend, transcribe=transcribe, blinks=blinks, seed=seed,
+                                  emotion=emotion, emotion_strength=emotion_strength)  # fmt: skip
         try:
             response = self.stub.Animate(request, timeout=timeout or self.timeout, metadata=self.metadata)
         except grpc.RpcError as exc:
@@ -389,16 +434,19 @@ class GrpcClient:
                        channels: int | None = None, realtime: bool = False, chunk_seconds: float = 0.02,
                        style: StyleInput = None, content: str | None = None, text: str | None = None,
                        words: Any = None, backend: str | None = None, lookahead_seconds: float | None = None,
+                       emotion: EmotionInput = None, emotion_strength: float | None = None,
                        timeout: float | None = None) -> FrameStream:  # fmt: skip
         """Stream a WAV file (path or ``PcmAudio``) or an iterator of PCM chunks / word lists; returns the frames.
 
         ``realtime``: send each chunk when its audio would have been spoken (a live microphone or TTS engine);
-        otherwise as fast as the server takes them.
+        otherwise as fast as the server takes them. ``emotion``: the emotion from the start (as ``animate``'s;
+        None: auto); put ``emotion_event(time, mix)`` items among the chunks to change it from a time on.
         """
         pb2, _ = stubs()
         items, rate, enc, ch = resolve_source(source, sample_rate, encoding, channels, chunk_seconds)
         config = stream_config(sample_rate=rate, encoding=enc, channels=ch, style=style, content=content, text=text,
-                               words=words, backend=backend, lookahead_seconds=lookahead_seconds)  # fmt: skip
+                               words=words, backend=backend, lookahead_seconds=lookahead_seconds, emotion=emotion,
+                               emotion_strength=emotion_strength)  # fmt: skip
 
         def requests() -> Iterator[Any]:
             yield pb2.StreamAnimateRequest(config=config)
@@ -446,9 +494,11 @@ class AsyncGrpcClient:
     async def animate(self, audio: AudioInput, *, text: str | None = None, words: Any = None,
                       style: StyleInput = None, format: str | None = None, content: str | None = None,
                       backend: str | None = None, transcribe: bool | None = None, blinks: bool | None = None,
-                      seed: int | None = None, timeout: float | None = None) -> AnimationResult:  # fmt: skip
+                      seed: int | None = None, emotion: EmotionInput = None, emotion_strength: float | None = None,
+                      timeout: float | None = None) -> AnimationResult:  # fmt: skip
         request = animate_request(audio, text=text, words=words, style=style, format=format, content=content,
-                                  backend=backend, transcribe=transcribe, blinks=blinks, seed=seed)  # fmt: skip
+                                  backend=backend, transcribe=transcribe, blinks=blinks, seed=seed,
+                                  emotion=emotion, emotion_strength=emotion_strength)  # fmt: skip
         try:
             response = await self.stub.Animate(request, timeout=timeout or self.timeout, metadata=self.metadata)
         except grpc.RpcError as exc:
@@ -459,12 +509,14 @@ class AsyncGrpcClient:
                        channels: int | None = None, realtime: bool = False, chunk_seconds: float = 0.02,
                        style: StyleInput = None, content: str | None = None, text: str | None = None,
                        words: Any = None, backend: str | None = None, lookahead_seconds: float | None = None,
+                       emotion: EmotionInput = None, emotion_strength: float | None = None,
                        timeout: float | None = None) -> AsyncFrameStream:  # fmt: skip
         """As ``GrpcClient.stream_animate``; ``source`` may also be an async iterator."""
         pb2, _ = stubs()
         items, rate, enc, ch = resolve_source(source, sample_rate, encoding, channels, chunk_seconds)
         config = stream_config(sample_rate=rate, encoding=enc, channels=ch, style=style, content=content, text=text,
-                               words=words, backend=backend, lookahead_seconds=lookahead_seconds)  # fmt: skip
+                               words=words, backend=backend, lookahead_seconds=lookahead_seconds, emotion=emotion,
+                               emotion_strength=emotion_strength)  # fmt: skip
 
         async def requests() -> AsyncIterator[Any]:
             yield pb2.StreamAnimateRequest(config=config)

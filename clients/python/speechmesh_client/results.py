@@ -75,6 +75,9 @@ class AnimationResult:
     media_type: str | None = None
     timings: dict[str, float] = field(default_factory=dict)  # seconds per server stage, when the server says
     extra: dict[str, Any] = field(default_factory=dict)  # anything else the format carried (template, faces, ...)
+    # the emotion used, as the server reports it: {"source", "strength", "track": [{"time", "emotion"}, ...],
+    # "applied_by"}; the track can be sent back as ``emotion``
+    emotion: dict[str, Any] | None = None
 
     @property
     def times(self) -> np.ndarray:
@@ -121,6 +124,7 @@ class StreamStatus:
     words: list[Word]
     notes: list[str]
     bilabials_closed: int = 0  # bilabials the server's lip-closure constraint shut the lips over, in the frames sent
+    emotion: dict[str, Any] | None = None  # the emotion the frames were animated with (as AnimationResult.emotion)
 
 
 # --- REST bodies and headers ------------------------------------------------------------------------------------

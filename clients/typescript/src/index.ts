@@ -34,6 +34,27 @@ export interface Word {
 
 export type AudioInput = Blob | ArrayBuffer | ArrayBufferView;
 
+/** Audio2Face-3D's ten emotion names (the server's vocabulary), and "neutral", which adds nothing. */
+export const EMOTION_NAMES = ["amazement", "anger", "cheekiness", "disgust", "fear", "grief", "joy", "outofbreath",
+                              "pain", "sadness", "neutral"] as const; // prettier-ignore
+export type EmotionName = (typeof EMOTION_NAMES)[number];
+/** A mix of emotions, each 0..1, e.g. { joy: 0.6, amazement: 0.3 }. */
+export type EmotionMix = Partial<Record<EmotionName, number>>;
+/** A time code: from `time` seconds, linear to the next one (held before the first and after the last). */
+export interface EmotionKey {
+  time: number;
+  emotion: EmotionName | EmotionMix;
+}
+/** "auto" (the server's default: read from the voice and the words), a name, a mix, or a list of time codes. */
+export type Emotion = "auto" | EmotionName | EmotionMix | EmotionKey[];
+/** The emotion the server animated with (json and npz bodies' metadata); `track` can be sent back as `emotion`. */
+export interface EmotionInfo {
+  source: "auto" | "request" | "neutral";
+  strength: number;
+  track: { time: number; emotion: EmotionMix }[];
+  applied_by: "network" | "rig" | null;
+}
+
 export interface AnimateOptions {
   /** The audio file (WAV, FLAC, OGG, MP3, ...): a Blob/File, or its bytes. */
   audio: AudioInput;
@@ -51,6 +72,10 @@ export interface AnimateOptions {
   transcribe?: boolean;
   blinks?: boolean;
   seed?: number;
+  /** The emotion; default "auto". Sent as the form field `emotion` (a mix or time codes as JSON). */
+  emotion?: Emotion;
+  /** 0..1, scales every emotion weight (default 1). */
+  emotionStrength?: number;
   /** Your own ARKit-named avatar (.glb), animated instead of the default head (format glb). */
   avatar?: AudioInput;
   requestId?: string;
@@ -89,6 +114,8 @@ export interface AnimationResult {
   file: Uint8Array;
   /** json and npz bodies carry the request's metadata (notes, word source, timings) too. */
   metadata?: Record<string, unknown>;
+  /** The emotion used (from json and npz bodies' metadata). */
+  emotion?: EmotionInfo;
 }
 
 export class SpeechmeshError extends Error {}
@@ -158,6 +185,9 @@ function fields(opts: AnimateOptions, format: Format): Record<string, string | n
   if (opts.transcribe !== undefined) out.transcribe = opts.transcribe;
   if (opts.blinks !== undefined) out.blinks = opts.blinks;
   if (opts.seed !== undefined) out.seed = opts.seed;
+  // a name as it is, a mix or a list of time codes as JSON text, in a form and in a JSON body alike
+  if (opts.emotion !== undefined) out.emotion = typeof opts.emotion === "string" ? opts.emotion : JSON.stringify(opts.emotion);
+  if (opts.emotionStrength !== undefined) out.emotion_strength = opts.emotionStrength;
   return out;
 }
 
@@ -228,6 +258,7 @@ function applyMetadata(result: AnimationResult, meta: Record<string, unknown> | 
   if (typeof meta.bilabials_closed === "number") result.bilabialsClosed = meta.bilabials_closed;
   if (typeof meta.word_source === "string") result.wordSource = meta.word_source;
   if (typeof meta.backend === "string") result.backend = meta.backend;
+  if (meta.emotion && typeof meta.emotion === "object") result.emotion = meta.emotion as EmotionInfo;
 }
 
 function floats(value: NpyValue | undefined): Float32Array | undefined {

@@ -120,6 +120,36 @@ test("errors are ApiErrors with the problem's status, kind and detail", { skip }
   await assert.rejects(new SpeechmeshClient({ baseUrl: "http://127.0.0.1:9" }).styles(), TransportError);
 });
 
+test("emotion and emotionStrength reach the server; the emotion used comes back", { skip }, async () => {
+  // needs the REST form fields `emotion` and `emotion_strength` (issue #18)
+  const blob = await audio();
+  const smile = (r) => {
+    const cols = r.blendshapeNames.flatMap((n, i) => (n.startsWith("mouthSmile") ? [i] : []));
+    let sum = 0;
+    for (let f = 0; f < r.frameCount; f++) for (const c of cols) sum += frameOf(r.weights, r.blendshapeNames.length, f)[c];
+    return sum / (r.frameCount * cols.length);
+  };
+  const neutral = await client.animate({ audio: blob, text: TEXT, format: "json", emotion: "neutral" });
+  const joy = await client.animate({ audio: blob, text: TEXT, format: "json", emotion: { joy: 1 }, emotionStrength: 0.5 });
+  assert.equal(neutral.emotion.source, "neutral");
+  assert.equal(joy.emotion.source, "request");
+  assert.equal(joy.emotion.strength, 0.5);
+  assert.deepEqual(joy.emotion.track, [{ time: 0, emotion: { joy: 1 } }]);
+  assert.ok(smile(joy) > smile(neutral) + 0.05, `${smile(joy)} vs ${smile(neutral)}`);
+  const coded = await client.animate({ audio: blob, text: TEXT, format: "npz", emotion: [{ time: 0, emotion: "sadness" }] });
+  assert.deepEqual(coded.emotion.track, [{ time: 0, emotion: { sadness: 1 } }]);
+  const viaJson = await new SpeechmeshClient({ baseUrl: URL_, body: "json" })
+    .animate({ audio: blob, text: TEXT, format: "json", emotion: { joy: 1 }, emotionStrength: 0.5 });
+  assert.equal(maxDiff(viaJson.weights, joy.weights), 0);
+  await assert.rejects(client.animate({ audio: blob, text: TEXT, emotion: { rage: 1 } }), (err) => {
+    assert.ok(err instanceof ApiError);
+    assert.equal(err.status, 400);
+    assert.equal(err.kind, "invalid-emotion");
+    assert.match(err.detail, /unknown emotion 'rage'/);
+    return true;
+  });
+});
+
 test("styles, model card and readiness", { skip }, async () => {
   assert.deepEqual((await client.styles()).styles, ["calm", "lively"]);
   assert.equal((await client.model()).id, "server-test");

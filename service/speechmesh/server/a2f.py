@@ -12,13 +12,32 @@ protos, Apache-2.0), message by message as A2F-3D defines it:
 
 The frames are StreamAnimate's (the same windowed engine, lookahead and finishing step: this module only
 translates the messages). The header's parameters act on them as ``adjust`` documents; what speechmesh cannot
-honour (emotions, A2F's mask and tongue-shape knobs) is accepted and named once in a WARNING status. Bad input
-ends with an ERROR status that says what to fix, then the matching gRPC code; the server keeps serving.
+honour (A2F's mask and tongue-shape knobs, some of its emotion blending) is accepted and named once in a WARNING
+status. Bad input ends with an ERROR status that says what to fix, then the matching gRPC code; the server keeps
+serving.
+
+Emotions (``emotion_settings``): A2F-3D's ten emotion names are speechmesh's (``emotion.EMOTIONS``, the same
+lower-case spelling; names are read case-insensitively), each 0–1, so they map one to one onto a StreamAnimate
+stream's emotion:
+
+* ``emotion_params.beginning_emotion`` → the stream's emotion from t = 0 (``StreamConfig.emotion``, a mix);
+  without it the stream starts in auto mode, speechmesh's reading of the voice (A2F-3D's Audio2Emotion);
+* each ``AudioWithEmotion.emotions`` time code → an ``EmotionEvent`` at its ``time_code`` (seconds from the
+  audio's start): the face moves to that mix from then on, over ``emotion_params.live_transition_time``
+  seconds (unset: the events' default, 0.2 s; at most 10 s), as A2F-3D's time-coded emotions do;
+* ``emotion_post_processing_params.emotion_strength`` → the stream's emotion strength (unset: 1, speechmesh's
+  default, not A2F-3D's 0.6: speechmesh's expressions are drawn for strength 1);
+* ``enable_preferred_emotion`` false → the given emotions are not used: auto mode throughout, as A2F-3D then
+  uses only what it detects.
+
+Still ignored (and named in the WARNING when set): ``emotion_contrast``, ``live_blend_coef``, ``max_emotions``,
+and ``preferred_emotion_strength`` (given emotions replace the detected ones rather than blend with them).
 """
 
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 import time
 from collections.abc import AsyncIterator
@@ -28,8 +47,10 @@ from typing import Any
 import grpc
 import numpy as np
 
+from ..emotion import InvalidEmotionError
 from ..errors import SpeechmeshError
 from ..face.arkit import ARKIT_BLENDSHAPES, UPPER_FACE_BLENDSHAPES, capitalised
+from ..stream_emotion import MAX_TRANSITION_S
 from ..streaming import StreamConfigError
 from . import a2f_proto
 from .grpc_errors import call_request_id, failure
@@ -121,13 +142,38 @@ def adjustments(header: Any) -> Adjustments:
             table[k] = combine(table[k], value)
     clamp = bs.enable_clamping_bs_weight if bs.HasField("enable_clamping_bs_weight") else False
 
-    if header.HasField("emotion_params") and (
-        header.emotion_params.beginning_emotion or header.emotion_params.HasField("live_transition_time")
-    ):
-        ignored.append("emotion parameters")  # fmt: skip
-    if header.HasField("emotion_post_processing_params") and header.emotion_post_processing_params.ListFields():
-        ignored.append("emotion post-processing parameters")
     return Adjustments(scale, offset, clamp, smoothing, ignored)
+
+
+@dataclass(frozen=True)
+class A2FEmotion:
+    """The header's emotion parameters as a StreamAnimate stream's (see the module docstring)."""
+
+    config: str  # StreamConfig.emotion: a JSON mix, or "auto"
+    strength: float | None  # StreamConfig.emotion_strength (None: unset, 1)
+    transition: float | None  # EmotionEvent.transition_seconds of the time codes (None: the default)
+    use_time_codes: bool  # False: enable_preferred_emotion is off, the chunks' emotions are not used
+    ignored: list[str]
+
+
+STILL_IGNORED_EMOTION = ("emotion_contrast", "live_blend_coef", "preferred_emotion_strength", "max_emotions")
+
+
+def emotion_settings(header: Any) -> A2FEmotion:
+    """The header's ``emotion_params`` and ``emotion_post_processing_params`` as the stream's emotion."""
+    params, post = header.emotion_params, header.emotion_post_processing_params
+    use = not post.HasField("enable_preferred_emotion") or post.enable_preferred_emotion
+    beginning = dict(params.beginning_emotion)
+    config = json.dumps(beginning) if beginning and use else "auto"
+    transition = None
+    if params.HasField("live_transition_time"):
+        value = params.live_transition_time
+        if not (math.isfinite(value) and value > 0):
+            raise A2FStreamError(f"emotion_params.live_transition_time is {value}; send seconds > 0.")
+        transition = min(float(value), MAX_TRANSITION_S)
+    strength = post.emotion_strength if post.HasField("emotion_strength") else None
+    ignored = [f"emotion post-processing parameter {name}" for name in STILL_IGNORED_EMOTION if post.HasField(name)]
+    return A2FEmotion(config, strength, transition, use, ignored)
 
 
 def adjust(frames: np.ndarray, adj: Adjustments, fps: float, state: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
@@ -206,14 +252,20 @@ class A2FControllerServicer:
         header = first.audio_stream_header
         rate = check_audio_header(header.audio_header, m)
         adj = adjustments(header)
+        emo = emotion_settings(header)
         received = bytearray()  # the audio as it came, to send back with each frame
-        emotions_seen = False
+        emotions_unused = False
 
         async def translated():
-            nonlocal emotions_seen
+            nonlocal emotions_unused
             yield pb2.StreamAnimateRequest(
                 config=pb2.StreamConfig(
-                    sample_rate=rate, encoding=pb2.AUDIO_ENCODING_PCM16, channels=1, content=pb2.CONTENT_WEIGHTS
+                    sample_rate=rate,
+                    encoding=pb2.AUDIO_ENCODING_PCM16,
+                    channels=1,
+                    content=pb2.CONTENT_WEIGHTS,
+                    emotion=emo.config,
+                    emotion_strength=emo.strength,
                 )
             )
             ended = False
@@ -232,7 +284,13 @@ class A2FControllerServicer:
                     if (len(received) + len(chunk.audio_buffer)) / 2 / rate > self.max_clip_seconds + 1e-9:
                         raise A2FStreamError(f"the stream is longer than {self.max_clip_seconds:g} s of audio; end it "
                                              "and start another for the rest.")  # fmt: skip
-                    emotions_seen = emotions_seen or len(chunk.emotions) > 0
+                    for coded in chunk.emotions:  # before the chunk's audio: its time codes are usually in it
+                        if not emo.use_time_codes:
+                            emotions_unused = True
+                            continue
+                        yield pb2.StreamAnimateRequest(emotion=pb2.EmotionEvent(
+                            time=coded.time_code, emotion=dict(coded.emotion),
+                            transition_seconds=emo.transition))  # fmt: skip
                     received.extend(chunk.audio_buffer)
                     yield pb2.StreamAnimateRequest(audio=pb2.AudioChunk(data=bytes(chunk.audio_buffer)))
                 elif part == "end_of_audio":
@@ -277,7 +335,8 @@ class A2FControllerServicer:
                     yield m.AnimationDataStream(event=m.Event(
                         event_type=m.Event.DESCRIPTOR.fields_by_name["event_type"].enum_type.values_by_name[
                             "END_OF_A2F_AUDIO_PROCESSING"].number))  # fmt: skip
-                    ignored = adj.ignored + (["time-coded emotions"] if emotions_seen else [])
+                    unused = ["time-coded emotions (enable_preferred_emotion is false)"] if emotions_unused else []
+                    ignored = adj.ignored + emo.ignored + unused
                     if ignored:
                         yield m.AnimationDataStream(status=m.Status(
                             code=m.Status.Code.Value("WARNING"),
@@ -292,6 +351,8 @@ class A2FControllerServicer:
             raise A2FStreamError(
                 str(exc).replace("EndOfStream", "EndOfAudio").replace("StreamConfig", "AudioStreamHeader")
             ) from None
+        except InvalidEmotionError as exc:  # an EmotionEvent is an AudioWithEmotion time code here
+            raise InvalidEmotionError(str(exc).replace("emotion event", "emotion time code")) from None
 
     @staticmethod
     async def _nothing_after_the_end(messages, wait_s: float = 0.2) -> None:

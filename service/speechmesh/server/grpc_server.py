@@ -30,11 +30,13 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from ..animation import Animation
+from ..audio import SAMPLE_RATE, Audio, frame_count
 from ..errors import SpeechmeshError
 from ..exporters import check_format
 from ..exporters.base import check_content, require_weights
 from ..features import ClipFeatures
 from ..pipeline import AnimateRequest, Pipeline
+from ..stream_emotion import AUTO_SPAN_S, StreamEmotion, auto_read
 from ..streaming import (
     PcmDecoder,
     StreamConfigError,
@@ -163,6 +165,7 @@ class ApiKeyInterceptor(grpc.aio.ServerInterceptor):
 class _WindowJob:
     features: ClipFeatures
     style: np.ndarray
+    emotion: np.ndarray | None  # the window's emotion frames, for a model with the emotion input
     future: Future = field(default_factory=Future)
 
 
@@ -179,10 +182,11 @@ class WindowBatcher:
         self._thread = threading.Thread(target=self._loop, name="speechmesh-stream-model", daemon=True)
         self._thread.start()
 
-    def submit(self, features: ClipFeatures, style: np.ndarray, first: bool = False) -> Future:
+    def submit(self, features: ClipFeatures, style: np.ndarray, first: bool = False,
+               emotion: np.ndarray | None = None) -> Future:  # fmt: skip
         """Queue a window; a stream's ``first`` goes ahead of the queue (its latency is the first-frame latency,
         while a later window's wait only makes the next one cover more frames)."""
-        job = _WindowJob(features, style)
+        job = _WindowJob(features, style, emotion)
         with self._cond:
             if self._stopping:
                 raise PoolClosedError("the server is shutting down; open the stream again (to another instance).")
@@ -202,7 +206,7 @@ class WindowBatcher:
                     return
                 batch = [self._queue.popleft() for _ in range(min(self.max_batch, len(self._queue)))]
             try:
-                outputs = self.pipeline.predictor.predict_many([(j.features, j.style) for j in batch])
+                outputs = self.pipeline.predictor.predict_many([(j.features, j.style, j.emotion) for j in batch])
             except BaseException as exc:  # noqa: BLE001 - handed to each waiting stream
                 for j in batch:
                     j.future.set_exception(exc)
@@ -239,6 +243,15 @@ def _words_pb(words) -> list:
     return [pb2.Word(word=w.word, start=w.start, end=w.end) for w in words]
 
 
+def emotion_pb(meta: dict | None):
+    """The pipeline's emotion metadata (``Emotion.metadata``, ``StreamEmotion.info``) as an EmotionInfo."""
+    if not meta:
+        return None
+    track = [pb2.EmotionKey(time=k["time"], emotion=k["emotion"]) for k in meta.get("track", [])]
+    return pb2.EmotionInfo(source=str(meta.get("source", "")), strength=float(meta.get("strength", 1.0)),
+                           track=track, applied_by=meta.get("applied_by") or "")  # fmt: skip
+
+
 @dataclass
 class _Stream:
     """What one StreamAnimate call set up from its config."""
@@ -249,9 +262,11 @@ class _Stream:
     style: Any  # model: style vector; procedural: a TeacherStyle
     names: list[str]
     text: str | None
+    emotion: StreamEmotion
     notes: list[str] = field(default_factory=list)
     bilabials_closed: int = 0  # over the frames sent (each window counts the closures of the frames it emits)
     pushing: bool = False  # a large chunk's STFT is running on a thread: no window until it is done
+    computing_to: int = 0  # the frames up to here are in a window being computed (their emotion is set)
 
 
 class AnimatorServicer(pb2_grpc.AnimatorServicer):
@@ -319,7 +334,9 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
         transcribe = request.transcribe if request.HasField("transcribe") else True  # unset: true, as over REST
         job = AnimateRequest(audio=bytes(request.audio), text=request.text or None, words=words,
                              style=style_spec(request.style), backend=backend, transcribe=transcribe,  # type: ignore[arg-type]
-                             blinks=request.blinks, seed=request.seed)  # fmt: skip
+                             blinks=request.blinks, seed=request.seed, emotion=request.emotion or "auto",
+                             emotion_strength=request.emotion_strength if request.HasField("emotion_strength")
+                             else 1.0)  # fmt: skip
         left = context.time_remaining()
         timeout = self.settings.request_timeout if left is None else min(self.settings.request_timeout, left)
         animation = await self.pool.submit(job, time.monotonic() + timeout)
@@ -342,6 +359,7 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
             word_source=WORD_SOURCES.get(meta.get("word_source", "none"), pb2.WORD_SOURCE_UNSPECIFIED),
             notes=[str(n) for n in meta.get("notes", [])], request_id=request_id,
             template_id=animation.template.name, bilabials_closed=int(meta.get("bilabials_closed", 0)),
+            emotion=emotion_pb(meta.get("emotion")),
         )  # fmt: skip
 
     @staticmethod
@@ -422,7 +440,9 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
             params = StreamParams(fps, lookahead, left_context=0.6, min_hop=0.2, max_seconds=max_seconds)
         if config.words:
             track.add(check_words([{"word": w.word, "start": w.start, "end": w.end} for w in config.words]))
-        stream = _Stream(StreamState(params, track, backend), PcmDecoder(fmt), content, style, names, text)
+        strength = config.emotion_strength if config.HasField("emotion_strength") else None
+        emotion = StreamEmotion.from_config(config.emotion or None, strength, fps)
+        stream = _Stream(StreamState(params, track, backend), PcmDecoder(fmt), content, style, names, text, emotion)
         template = self.pipeline.template
         header = pb2.StreamHeader(
             fps=fps, blendshape_names=names if content == "weights" else [],
@@ -460,6 +480,7 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
                 if reader.done() and reader.exception() is not None:
                     raise reader.exception()  # type: ignore[misc]
                 await self._refresh_vectors(state, clock)
+                await self._read_emotion(st, clock)
                 t0 = time.perf_counter()
                 window = None if st.pushing else state.next_window()
                 if window is None:
@@ -490,7 +511,7 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
             reader.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await reader
-        words, notes = state.words.words, list(st.notes)
+        words, notes = state.words.words, list(st.notes) + st.emotion.notes
         if not words and st.text is None:
             notes.append("no words or transcript: animated from the audio alone (send StreamConfig.words or "
                          "WordEvent for the text)")  # fmt: skip
@@ -505,7 +526,8 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
         yield pb2.StreamAnimateResponse(status=pb2.StreamStatus(
             frame_count=state.emitted, audio_seconds=state.mel.duration, processing_seconds=clock["compute"],
             first_frame_latency=first_frame_latency or 0.0, windows=state.windows, words=_words_pb(words),
-            notes=[n for n in notes if n], bilabials_closed=st.bilabials_closed))  # fmt: skip
+            notes=[n for n in notes if n], bilabials_closed=st.bilabials_closed,
+            emotion=emotion_pb(st.emotion.info(self._emotion_applied_by(st), state.mel.duration))))  # fmt: skip
 
     async def _read(self, messages, st: _Stream, progress: asyncio.Event, clock: dict) -> None:
         """Feed the stream's audio and words into its state as they arrive (in the event loop: cheap per chunk)."""
@@ -532,12 +554,18 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
                 if message.words.words:
                     state.words.add(check_words([{"word": w.word, "start": w.start, "end": w.end}
                                                  for w in message.words.words]))  # fmt: skip
+            elif kind == "emotion":
+                event = message.emotion
+                transition = event.transition_seconds if event.HasField("transition_seconds") else None
+                sent = max(state.emitted, st.computing_to) / state.p.fps
+                st.emotion.event(event.time, dict(event.emotion), transition, sent)
             elif kind == "end":
                 state.end(st.decoder.decode(b"", last=True))
             elif kind == "config":
                 raise StreamConfigError("StreamConfig comes once, as the first message; send audio, words or end.")
             else:
-                raise StreamConfigError("an empty StreamAnimateRequest; set one of config, audio, words or end.")
+                raise StreamConfigError("an empty StreamAnimateRequest; set one of config, audio, words, emotion or "
+                                        "end.")  # fmt: skip
             clock["compute"] += time.perf_counter() - t0
             if kind != "audio" or state.due():  # wake the stream only when it has work: not on every 20 ms chunk
                 progress.set()
@@ -553,27 +581,69 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
             track.set_vectors(key, await asyncio.to_thread(track.embed, key))
             clock["compute"] += time.perf_counter() - t0
 
+    async def _read_emotion(self, st: _Stream, clock: dict) -> None:
+        """Auto mode: read the emotion of the last few seconds (``stream_emotion``), on a thread; the audio, words
+        and mel are copied here first, so the reader can keep appending meanwhile."""
+        state = st.state
+        if st.pushing or not st.emotion.read_due(state.mel.duration, state.mel.ended):
+            return
+        t0 = time.perf_counter()
+        fps = state.p.fps
+        duration = state.mel.duration
+        stop = state.mel.complete_frames(fps)
+        start = max(0, int(math.floor((duration - AUTO_SPAN_S) * fps)))
+        if stop <= start:
+            return
+        offset = start / fps
+        audio = Audio(state.mel.samples.view[int(round(offset * SAMPLE_RATE)) :].copy())
+        mel = state.mel.frames(start, stop, fps)
+        words, phones = list(state.words.words), list(state.words.phones())
+        vector = await asyncio.to_thread(auto_read, audio, words, phones, mel, fps, offset)
+        sent = max(state.emitted, st.computing_to) / fps
+        st.emotion.read(vector, duration, sent)
+        clock["compute"] += time.perf_counter() - t0
+
+    def _emotion_applied_by(self, st: _Stream) -> str | None:
+        """Who draws a stream's emotion (as ``Pipeline._emotion_applied_by``)."""
+        if st.state.backend == "procedural":
+            return "rig"
+        if self.pipeline.predictor.n_emotions > 0:
+            return "network"
+        return "rig" if self.pipeline.predictor.card.output_space == "weights" else None
+
     async def _run_window(self, st: _Stream, window: Window) -> np.ndarray:
         """The window's final frames (T × D rows), finished by the same step as offline requests
-        (``Pipeline.finish_frames``: clipping, and the model's lip closure over the window's phones)."""
+        (``Pipeline.finish_frames``: clipping, the rig's emotion for a model without the emotion input, and the
+        model's lip closure over the window's phones). Its emotion frames are read from the stream's track now,
+        before any await, so an event arriving meanwhile applies from the next window's frames on."""
         fps = st.state.p.fps
+        st.computing_to = window.emit_to
+        rig_emotion = None
         if st.state.backend == "model":
             features = ClipFeatures(mel=window.mel, text=window.text, words=[], phones=[],
                                     text_present=window.text_present)  # type: ignore[arg-type]  # fmt: skip
-            job = self._batcher().submit(features, st.style, first=window.emit_from == 0)
+            emotion = _nonzero(st.emotion.frames(window.start, window.stop))
+            takes = self.pipeline.predictor.n_emotions > 0
+            job = self._batcher().submit(features, st.style, first=window.emit_from == 0,
+                                         emotion=emotion if takes else None)  # fmt: skip
+            rig_emotion = None if takes else emotion
             output = await asyncio.wrap_future(job)
             card = self.pipeline.predictor.card
             space, names = card.output_space, list(card.basis_names)
         else:
             from ..teacher.rig import teacher_weights
 
+            assert window.audio is not None
+            n = frame_count(window.audio.duration, fps)
+            emotion = _nonzero(st.emotion.frames(window.start, window.start + n))
             output = await asyncio.to_thread(teacher_weights, window.audio, window.words, window.phones, fps,
-                                             st.style)  # fmt: skip
+                                             st.style, emotion)  # fmt: skip
             space, names = "weights", st.names
         frames = self.pipeline.finish_frames(
             output, backend=st.state.backend, space=space, names=names, phones=window.phones,
             duration=(window.stop - window.start) / fps, fps=fps,
             count_span=((window.emit_from - window.start) / fps, (window.emit_to - window.start) / fps),
+            emotion=rig_emotion,
         )  # fmt: skip
         st.bilabials_closed += frames.bilabials_closed
         if frames.weights is not None:
@@ -600,6 +670,11 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
         for k, v in enumerate(np.asarray(values, np.float32)):
             batch.frames.add(index=first + k, time=(first + k) / fps, offsets=v.reshape(-1).tolist())
         return batch
+
+
+def _nonzero(frames: np.ndarray) -> np.ndarray | None:
+    """Emotion frames, or None where they are all zero (neutral: the same numbers as without emotion)."""
+    return frames if frames.any() else None
 
 
 def _push_and_update(state: StreamState, samples: np.ndarray) -> None:
