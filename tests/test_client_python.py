@@ -301,3 +301,64 @@ def test_async_stream_from_an_async_generator_at_real_time_pace(server):
     assert len(frames) == stream.status.frame_count > 0
     # paced like a microphone: frames arrive while the audio is still being sent, not all at the end
     assert frames[-1].received - frames[0].received > 0.3
+
+
+def test_emotion_in_every_form_is_sent_and_what_the_server_used_comes_back(server, rest, reference):
+    path, text, _ = SHORT
+    smile = [reference.blendshape_names.index(n) for n in ("mouthSmileLeft", "mouthSmileRight")]
+    neutral = rest.animate(path, text=text, emotion="neutral")
+    assert neutral.emotion == {"source": "neutral", "strength": 1.0, "track": [{"time": 0.0, "emotion": {}}],
+                               "applied_by": None}  # fmt: skip
+    joy = rest.animate(path, text=text, emotion="joy", emotion_strength=0.8)  # npz: metadata from the body
+    assert joy.emotion["source"] == "request" and joy.emotion["strength"] == 0.8
+    assert joy.weights[:, smile].mean() > neutral.weights[:, smile].mean() + 0.2
+    as_glb = rest.animate(path, text=text, emotion="joy", emotion_strength=0.8, format="glb")  # from X-Emotion
+    assert as_glb.emotion == joy.emotion and as_glb.file[:4] == b"glTF"
+    mix = {"joy": 0.5, "amazement": 0.25}
+    track = [{"time": 0.0, "emotion": {"joy": 1.0}}, {"time": 0.8, "emotion": {"sadness": 1.0}}]
+    with RestClient(server.url, body="json") as json_client:
+        for value in (mix, track, tuple(track)):
+            multipart = rest.animate(path, text=text, emotion=value)
+            json_body = json_client.animate(path, text=text, emotion=value)
+            np.testing.assert_array_equal(multipart.weights, json_body.weights)
+            want = [{"time": 0.0, "emotion": mix}] if isinstance(value, dict) else track
+            assert multipart.emotion["track"] == json_body.emotion["track"] == want
+    auto = rest.animate(path, text=text)
+    assert auto.emotion["source"] == "auto"
+    sent_back = rest.animate(path, text=text, emotion=auto.emotion["track"])
+    np.testing.assert_allclose(sent_back.weights, auto.weights, atol=5e-3)
+
+    async def async_joy():
+        async with AsyncRestClient(server.url) as client:
+            return await client.animate(path, text=text, emotion="joy", emotion_strength=0.8)
+
+    assert asyncio.run(async_joy()).emotion == joy.emotion
+    with pytest.raises(InvalidRequestError) as e:
+        rest.animate(path, text=text, emotion={"joy": 2.0})
+    assert e.value.kind == "invalid-emotion" and "weights must be from 0 to 1" in e.value.detail
+    with pytest.raises(InvalidRequestError) as e:
+        rest.animate(path, text=text, emotion="grumpy")
+    assert e.value.status == 400 and "grumpy" in e.value.detail and "joy" in e.value.valid
+    with pytest.raises(InvalidRequestError) as e:
+        rest.animate(path, text=text, emotion="joy", emotion_strength=1.5)
+    assert "emotion_strength is 1.5" in e.value.detail
+
+
+def test_cli_animate_sends_the_emotion_flags(server, tmp_path):
+    path, text, _ = SHORT
+    track = tmp_path / "track.json"
+    track.write_text(json.dumps([{"time": 0.0, "emotion": "fear"}, {"time": 0.5, "emotion": {"joy": 0.4}}]))
+    base = [sys.executable, "-m", "speechmesh_client.cli", "animate", str(path), "--text", text, "--url", server.url]
+    for flags, want in ((["--emotion", "anger", "--emotion-strength", "0.5"], [{"time": 0.0, "emotion": {"anger": 1.0}}]),
+                        (["--emotion", '{"pain": 0.3}'], [{"time": 0.0, "emotion": {"pain": 0.3}}]),
+                        (["--emotion", str(track)], [{"time": 0.0, "emotion": {"fear": 1.0}},
+                                                      {"time": 0.5, "emotion": {"joy": 0.4}}])):  # fmt: skip
+        done = subprocess.run(base + flags, capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr
+        assert json.loads(done.stdout)["emotion"]["track"] == want
+    assert (
+        json.loads(subprocess.run(base, capture_output=True, text=True, timeout=120).stdout)["emotion"]["source"]
+        == "auto"
+    )
+    bad = subprocess.run(base + ["--emotion", "grumpy"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "invalid-emotion" in bad.stderr and "grumpy" in bad.stderr

@@ -292,7 +292,7 @@ def test_openapi_documents_both_bodies_with_examples(client):
     multipart = body["multipart/form-data"]["schema"]["properties"]
     assert multipart["audio"]["format"] == "binary"
     assert set(multipart) == {"audio", "avatar", "text", "words", "style", "content", "format", "backend", "transcribe",
-                              "blinks", "seed"}  # fmt: skip
+                              "blinks", "seed", "emotion", "emotion_strength"}  # fmt: skip
     for name, prop in multipart.items():
         assert name in ("audio", "avatar") or "example" in prop or "examples" in prop, name
     assert body["application/json"]["schema"]["properties"]["audio"]["contentEncoding"] == "base64"

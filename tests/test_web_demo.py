@@ -227,3 +227,16 @@ def test_two_styles_mixed_are_sent_as_json_weights(demo):
     first, second = mix["styles"]
     assert json.loads(mix["style"]) == {first: 0.7, second: 0.3}
     assert mix["status"] == "ready"
+
+
+def test_emotion_picker_and_intensity_reach_the_server_and_its_report_is_shown(demo):
+    r = demo["report"]
+    first = r["state"]["emotion"]  # the default: auto, read from the clip, reported by the server
+    assert first["source"] == "auto" and first["strength"] == 1.0 and first["track"]
+    assert r["emotionReport"].startswith("Emotion (auto, strength 1.00")
+    mix = r["mix"]
+    assert mix["emotionSent"] == ["joy", "0.6"]
+    assert mix["emotion"] == {"source": "request", "strength": 0.6, "track": [{"time": 0.0, "emotion": {"joy": 1.0}}],
+                              "applied_by": mix["emotion"]["applied_by"]}  # fmt: skip
+    assert mix["emotion"]["applied_by"] in ("network", "rig")
+    assert "Emotion (request, strength 0.60" in mix["emotionReport"] and "joy 1.00" in mix["emotionReport"]

@@ -102,6 +102,15 @@ def cmd_align(args: argparse.Namespace) -> int:
     return 0
 
 
+def emotion_argument(value: str) -> str:
+    """``--emotion`` as the pipeline takes it: a name or JSON text as given, or the text of a ``.json`` file (a
+    time-coded list is easier to keep in a file than to quote on a command line)."""
+    path = Path(value)
+    if value.strip()[:1] not in ("{", "[") and path.suffix.lower() == ".json" and path.is_file():
+        return path.read_text(encoding="utf-8")
+    return value
+
+
 def cmd_animate(args: argparse.Namespace) -> int:
     """One file in, one file out, through the same pipeline as the service; stage timings on stderr."""
     from .exporters import encode, format_from_extension
@@ -114,7 +123,8 @@ def cmd_animate(args: argparse.Namespace) -> int:
     pipeline = Pipeline(settings)
     request = AnimateRequest(audio=Path(args.audio).read_bytes(), text=args.text, words=words, style=args.style,
                              backend=args.backend, transcribe=not args.no_transcribe, blinks=args.blinks,
-                             seed=args.seed)  # fmt: skip
+                             seed=args.seed, emotion=emotion_argument(args.emotion),
+                             emotion_strength=args.emotion_strength)  # fmt: skip
     animation = pipeline.run(request)
     t0 = time.perf_counter()
     avatar = Path(args.avatar).read_bytes() if args.avatar else None
@@ -128,6 +138,7 @@ def cmd_animate(args: argparse.Namespace) -> int:
         print(f"note: {note}", file=sys.stderr)
     print(json.dumps({"out": args.out, "format": fmt, "frames": animation.n_frames, "fps": animation.fps,
                       "bytes": len(encoded.data), "transcript": animation.metadata["transcript"],
+                      "emotion": animation.metadata.get("emotion"),
                       **{k: v for k, v in encoded.metadata.items() if k in ("unmatched", "missing")}}))  # fmt: skip
     return 0
 
@@ -280,6 +291,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--blinks", action="store_true", help="add seeded natural blinks")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-transcribe", action="store_true", help="without --text: audio-only, no recognition")
+    p.add_argument("--emotion", default="auto",
+                   help="auto (from the voice and words), neutral, a name (joy, anger, ...), a JSON mix such as "
+                   '\'{"joy": 0.6}\', a JSON list of time codes \'[{"time": 0, "emotion": "joy"}, ...]\', or a .json '
+                   "file of either")  # fmt: skip
+    p.add_argument("--emotion-strength", type=float, default=1.0, help="0–1: scales every emotion weight")
     p.add_argument("-o", "--out", required=True)
     p.set_defaults(func=cmd_animate)
 

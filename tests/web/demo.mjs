@@ -39,6 +39,7 @@ try {
   mark('animated');
   report.state = await page.evaluate(() => JSON.parse(JSON.stringify(window.speechmesh.state)));
   if (report.state.status !== 'ready') throw new Error(`animate failed: ${report.state.error}`);
+  report.emotionReport = await page.textContent('#emotion-report');
   report.timelineWords = await page.$$eval('#timeline .word', (w) => w.map((x) => x.textContent));
   report.hasMixer = await page.evaluate(() => window.speechmesh.mixer !== null);
   report.curves = await page.evaluate(() => ['jawOpen', 'mouthClose', 'browInnerUp'].map((n) => window.speechmesh.curve(n)?.times.length ?? 0));
@@ -109,8 +110,13 @@ try {
   }
   mark('avatar');
 
-  // Mix two styles: the style field goes out as JSON weights.
+  // Mix two styles: the style field goes out as JSON weights; with it, an emotion picked and its intensity set.
   const [a, b] = report.styles;
+  await page.selectOption('#emotion', 'joy');
+  await page.$eval('#emotion-strength', (el) => {
+    el.value = '0.6';
+    el.dispatchEvent(new Event('input', { bubbles: true }));
+  });
   await page.selectOption('#style-a', a);
   await page.selectOption('#style-b', b);
   await page.$eval('#mix', (el) => {
@@ -120,15 +126,21 @@ try {
   await page.evaluate(() => { // note the style field of the next form the page sends (its Blob body is opaque)
     const send = window.fetch;
     window.fetch = (url, init) => {
-      if (init?.body instanceof FormData) window.sentStyle = init.body.get('style');
+      if (init?.body instanceof FormData) {
+        window.sentStyle = init.body.get('style');
+        window.sentEmotion = [init.body.get('emotion'), init.body.get('emotion_strength')];
+      }
       return send(url, init);
     };
   });
   const before = await page.evaluate(() => window.speechmesh.state.requests);
   await press('#animate');
-  report.mix = { styles: [a, b], style: await page.evaluate(() => window.sentStyle ?? null) };
+  report.mix = { styles: [a, b], style: await page.evaluate(() => window.sentStyle ?? null),
+    emotionSent: await page.evaluate(() => window.sentEmotion ?? null) };
   await page.waitForFunction((n) => window.speechmesh.state.requests > n || window.speechmesh.state.status === 'error', before);
   report.mix.status = await page.evaluate(() => window.speechmesh.state.status);
+  report.mix.emotion = await page.evaluate(() => window.speechmesh.state.emotion);
+  report.mix.emotionReport = await page.textContent('#emotion-report');
   mark('mixed');
 
   // Record from the (fake) microphone: what Animate would send must be a WAV.

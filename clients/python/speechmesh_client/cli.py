@@ -38,13 +38,23 @@ def _style(text: str | None) -> Any:
     return text
 
 
+def _emotion(text: str | None) -> Any:
+    """An emotion name, a JSON mix or list of time codes, or a .json file of either."""
+    if text and not text.lstrip().startswith(("{", "[")) and text.lower().endswith(".json") and Path(text).is_file():
+        text = Path(text).read_text(encoding="utf-8")
+    if text and text.lstrip().startswith(("{", "[")):
+        return json.loads(text)
+    return text
+
+
 def summary(result: AnimationResult) -> dict[str, Any]:
     shapes = {
         k: list(getattr(result, k).shape) for k in ("weights", "offsets", "vertices") if getattr(result, k) is not None
     }
     return {"frames": result.frame_count, "fps": result.fps, "duration": result.duration, "model": result.model_id,
             "backend": result.backend, "word_source": result.word_source, "words": len(result.words),
-            "notes": result.notes, "arrays": shapes, "request_id": result.request_id}  # fmt: skip
+            "notes": result.notes, "arrays": shapes, "request_id": result.request_id,
+            "emotion": result.emotion}  # fmt: skip
 
 
 def cmd_animate(args: argparse.Namespace) -> int:
@@ -52,6 +62,8 @@ def cmd_animate(args: argparse.Namespace) -> int:
     words = json.loads(Path(args.words).read_text()) if args.words else None
     kw = dict(text=args.text, words=words, style=_style(args.style), format=fmt, content=args.content,
               backend=args.backend, transcribe=args.transcribe, blinks=args.blinks or None, seed=args.seed)  # fmt: skip
+    if args.emotion is not None or args.emotion_strength is not None:  # left out, each is the server's default
+        kw.update(emotion=_emotion(args.emotion), emotion_strength=args.emotion_strength)
     if args.grpc:
         from .grpc_client import GrpcClient
 
@@ -144,6 +156,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="without text or words: recognise the speech (the REST default)")  # fmt: skip
     p.add_argument("--blinks", action="store_true", help="add seeded natural blinks")
     p.add_argument("--seed", type=int, help="seed of the blinks")
+    p.add_argument("--emotion", help='auto (the default), neutral, a name (joy, anger, ...), a JSON mix such as '
+                   '\'{"joy": 0.6}\', a JSON list of time codes \'[{"time": 0, "emotion": "joy"}, ...]\', or a .json '
+                   "file of either")  # fmt: skip
+    p.add_argument("--emotion-strength", type=float, help="0–1: scales every emotion weight (default 1)")
     target = p.add_mutually_exclusive_group()
     target.add_argument("--url", help="REST base URL (default: $SPEECHMESH_URL or http://127.0.0.1:8000)")
     target.add_argument("--grpc", metavar="HOST:PORT", help="use gRPC at this address instead of REST")

@@ -10,7 +10,7 @@ import base64
 import json
 import os
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -25,6 +25,8 @@ from .results import FILE_FORMATS, AnimationResult, Word, as_words, decode_body,
 
 AudioInput = bytes | bytearray | str | os.PathLike | IO[bytes]
 StyleInput = str | Mapping[str, float] | None
+# "auto", "neutral", a name, a mix {"joy": 0.6}, or time codes [{"time": 0.0, "emotion": {"joy": 0.8}}, ...]
+EmotionInput = str | Mapping[str, float] | Sequence[Mapping[str, Any]] | None
 DEFAULT_URL = "http://127.0.0.1:8000"
 
 
@@ -55,14 +57,19 @@ class AnimateCall:
 def build_animate(audio: AudioInput, *, text: str | None = None, words: Any = None, style: StyleInput = None,
                   format: str | None = None, content: str | None = None, backend: str | None = None,
                   transcribe: bool | None = None, blinks: bool | None = None, seed: int | None = None,
-                  avatar: AudioInput | None = None, request_id: str | None = None,
-                  body: str = "multipart") -> AnimateCall:  # fmt: skip
-    """The request for an animation. ``format`` None asks for npz: every array, decoded into the result."""
+                  avatar: AudioInput | None = None, request_id: str | None = None, emotion: EmotionInput = None,
+                  emotion_strength: float | None = None, body: str = "multipart") -> AnimateCall:  # fmt: skip
+    """The request for an animation. ``format`` None asks for npz: every array, decoded into the result.
+
+    ``emotion``: a name (or "auto", "neutral") as text; a mix (dict) or time codes (list) go as JSON, as text in a
+    multipart body and as JSON values in a JSON one. ``emotion_strength``: 0–1. None leaves each to the server
+    (auto, 1.0)."""
     fmt = (format or "npz").lower().lstrip(".")
     data, name = read_audio(audio)
     word_list = [w.to_json() for w in as_words(words)] if words is not None and not isinstance(words, str) else words
     fields: dict[str, Any] = {"text": text, "words": word_list, "style": style, "content": content, "format": fmt,
-                              "backend": backend, "transcribe": transcribe, "blinks": blinks, "seed": seed}  # fmt: skip
+                              "backend": backend, "transcribe": transcribe, "blinks": blinks, "seed": seed,
+                              "emotion": _emotion_value(emotion), "emotion_strength": emotion_strength}  # fmt: skip
     fields = {k: v for k, v in fields.items() if v is not None}
     headers = {"X-Request-ID": request_id} if request_id else {}
     avatar_bytes = read_audio(avatar)[0] if avatar is not None else None
@@ -78,6 +85,15 @@ def build_animate(audio: AudioInput, *, text: str | None = None, words: Any = No
     if avatar_bytes is not None:
         files["avatar"] = ("avatar.glb", avatar_bytes, "model/gltf-binary")
     return AnimateCall(fmt, files, form, None, headers, format is not None)
+
+
+def _emotion_value(emotion: EmotionInput) -> Any:
+    """A mix or time codes as plain JSON values (a Mapping or tuple need not be a dict or list); text as it is."""
+    if emotion is None or isinstance(emotion, str):
+        return emotion
+    if isinstance(emotion, Mapping):
+        return dict(emotion)
+    return [dict(key) if isinstance(key, Mapping) else key for key in emotion]
 
 
 def _body_json(response: httpx.Response) -> Any:
@@ -159,12 +175,14 @@ class RestClient(_Base):
     def animate(self, audio: AudioInput, *, text: str | None = None, words: list[Word] | list[dict] | None = None,
                 style: StyleInput = None, format: str | None = None, content: str | None = None,
                 backend: str | None = None, transcribe: bool | None = None, blinks: bool | None = None,
-                seed: int | None = None, avatar: AudioInput | None = None,
-                request_id: str | None = None) -> AnimationResult:  # fmt: skip
-        """Animate one clip. ``format`` None: all arrays (npz) decoded; a file format also returns its bytes."""
+                seed: int | None = None, avatar: AudioInput | None = None, request_id: str | None = None,
+                emotion: EmotionInput = None, emotion_strength: float | None = None) -> AnimationResult:  # fmt: skip
+        """Animate one clip. ``format`` None: all arrays (npz) decoded; a file format also returns its bytes.
+        ``emotion``/``emotion_strength``: see ``build_animate``; ``result.emotion`` is what the server used."""
         call = build_animate(audio, text=text, words=words, style=style, format=format, content=content,
                              backend=backend, transcribe=transcribe, blinks=blinks, seed=seed, avatar=avatar,
-                             request_id=request_id, body=self.body)  # fmt: skip
+                             request_id=request_id, emotion=emotion, emotion_strength=emotion_strength,
+                             body=self.body)  # fmt: skip
         try:
             response = self.http.post("/v1/animate", files=call.files, data=call.data, json=call.json,
                                       headers=call.headers)  # fmt: skip
@@ -213,11 +231,13 @@ class AsyncRestClient(_Base):
                       words: list[Word] | list[dict] | None = None, style: StyleInput = None,
                       format: str | None = None, content: str | None = None, backend: str | None = None,
                       transcribe: bool | None = None, blinks: bool | None = None, seed: int | None = None,
-                      avatar: AudioInput | None = None, request_id: str | None = None) -> AnimationResult:  # fmt: skip
+                      avatar: AudioInput | None = None, request_id: str | None = None, emotion: EmotionInput = None,
+                      emotion_strength: float | None = None) -> AnimationResult:  # fmt: skip
         """As ``RestClient.animate``."""
         call = build_animate(audio, text=text, words=words, style=style, format=format, content=content,
                              backend=backend, transcribe=transcribe, blinks=blinks, seed=seed, avatar=avatar,
-                             request_id=request_id, body=self.body)  # fmt: skip
+                             request_id=request_id, emotion=emotion, emotion_strength=emotion_strength,
+                             body=self.body)  # fmt: skip
         try:
             response = await self.http.post("/v1/animate", files=call.files, data=call.data, json=call.json,
                                             headers=call.headers)  # fmt: skip

@@ -74,6 +74,9 @@ class AnimationResult:
     file: bytes | None = None
     media_type: str | None = None
     timings: dict[str, float] = field(default_factory=dict)  # seconds per server stage, when the server says
+    # the emotion the server used: {source: auto|request|neutral, strength, track: [{time, emotion}], applied_by};
+    # ``track`` is what ``emotion=`` takes, to send it back changed. None: the server did not say.
+    emotion: dict[str, Any] | None = None
     extra: dict[str, Any] = field(default_factory=dict)  # anything else the format carried (template, faces, ...)
 
     @property
@@ -197,6 +200,7 @@ def result_from_headers(headers: Mapping[str, str]) -> AnimationResult:
         request_id=headers.get("x-request-id", ""),
         vertex_count=int(vertex_count),
         timings=parse_server_timing(headers.get("server-timing", "")),
+        emotion=_or(_json_header(headers, "x-emotion", None), None),
         extra={
             "shapes": shapes,
             "content": headers.get("x-content", ""),
@@ -274,6 +278,8 @@ def _apply_metadata(result: AnimationResult, meta: dict[str, Any]) -> None:
     for key in ("backend", "word_source", "request_id"):
         if meta.get(key):
             setattr(result, key, str(meta[key]))
+    if meta.get("emotion") is not None:
+        result.emotion = dict(meta["emotion"])
     if meta.get("timings"):
         result.timings = {k: float(v) for k, v in meta["timings"].items() if k != "batch_size"}
     for key in ("transcript", "text_used", "unaligned_words"):

@@ -205,6 +205,13 @@ export interface operations {
                      */
                     seed?: number;
                     /**
+                     * Emotion Strength
+                     * @description 0–1: scales every emotion weight (auto's and yours); 0 animates without emotion
+                     * @default 1
+                     * @example 0.7
+                     */
+                    emotion_strength?: number;
+                    /**
                      * Audio
                      * Format: binary
                      * @description the audio file: WAV, FLAC, OGG/Vorbis or Opus, MP3, AIFF; any rate, any channels
@@ -228,6 +235,14 @@ export interface operations {
                      * @example {"calm": 0.5, "lively": 0.5}
                      */
                     style?: string | null;
+                    /**
+                     * Emotion
+                     * @description the emotion to animate: 'auto' (the default: read per phrase from the voice and the words), 'neutral', one of A2F-3D's ten names (amazement, anger, cheekiness, disgust, fear, grief, joy, outofbreath, pain, sadness) at 1.0, a mix of them as JSON weights 0–1 such as {"joy": 0.6, "amazement": 0.3}, or a JSON list of time codes [{time, emotion}] in seconds, increasing, inside the audio, interpolated between them; the response reports what was used (X-Emotion, and metadata.emotion in json/npz), in the time-coded form this field takes back (mixes and lists as JSON text)
+                     * @example joy
+                     * @example {"joy": 0.6, "amazement": 0.3}
+                     * @example [{"time": 0.0, "emotion": {"joy": 0.8}}, {"time": 1.0, "emotion": {"sadness": 0.5}}]
+                     */
+                    emotion?: string | null;
                 };
                 "application/json": {
                     /**
@@ -281,6 +296,13 @@ export interface operations {
                      */
                     seed?: number;
                     /**
+                     * Emotion Strength
+                     * @description 0–1: scales every emotion weight (auto's and yours); 0 animates without emotion
+                     * @default 1
+                     * @example 0.7
+                     */
+                    emotion_strength?: number;
+                    /**
                      * Words
                      * @description word timestamps instead of a transcript: a list of {word, start, end} in seconds; starts non-decreasing, start < end, inside the audio
                      * @example [
@@ -312,6 +334,39 @@ export interface operations {
                     style?: string | {
                         [key: string]: number;
                     } | null;
+                    /**
+                     * Emotion
+                     * @description the emotion to animate: 'auto' (the default: read per phrase from the voice and the words), 'neutral', one of A2F-3D's ten names (amazement, anger, cheekiness, disgust, fear, grief, joy, outofbreath, pain, sadness) at 1.0, a mix of them as JSON weights 0–1 such as {"joy": 0.6, "amazement": 0.3}, or a JSON list of time codes [{time, emotion}] in seconds, increasing, inside the audio, interpolated between them; the response reports what was used (X-Emotion, and metadata.emotion in json/npz), in the time-coded form this field takes back
+                     * @example joy
+                     * @example {
+                     *       "amazement": 0.3,
+                     *       "joy": 0.6
+                     *     }
+                     * @example [
+                     *       {
+                     *         "emotion": {
+                     *           "joy": 0.8
+                     *         },
+                     *         "time": 0
+                     *       },
+                     *       {
+                     *         "emotion": {
+                     *           "sadness": 0.5
+                     *         },
+                     *         "time": 1
+                     *       }
+                     *     ]
+                     */
+                    emotion?: string | {
+                        [key: string]: number;
+                    } | {
+                        /** Time */
+                        time: number;
+                        /** Emotion */
+                        emotion: string | {
+                            [key: string]: number;
+                        };
+                    }[] | null;
                     /**
                      * Audio
                      * @description the audio file's bytes in base64 (a data: URL prefix is allowed)
@@ -354,6 +409,10 @@ export interface operations {
                     "X-Notes-Omitted"?: string;
                     /** @description how many bilabials (P, B, M) the lip-closure constraint shut the lips over */
                     "X-Bilabials-Closed"?: string;
+                    /** @description the emotion used, as JSON {source: auto, request or neutral; strength; track: the time codes [{time, emotion}] (what `emotion` takes, so it can be sent back changed); applied_by: network, rig or null} */
+                    "X-Emotion"?: string;
+                    /** @description why X-Emotion is absent: too many time codes for a header (json and npz bodies carry them) */
+                    "X-Emotion-Omitted"?: string;
                     /** @description milliseconds per stage: queue, decode, mel, alignment, text_model, model, encode */
                     "Server-Timing"?: string;
                     [name: string]: unknown;
@@ -367,7 +426,7 @@ export interface operations {
                     "application/json": Record<string, never>;
                 };
             };
-            /** @description bad input: no audio, too short, bad words, unknown style, format, content or backend, a transcript too long or not UTF-8, a malformed multipart body */
+            /** @description bad input: no audio, too short, bad words, unknown style, format, content or backend, a transcript too long or not UTF-8, a malformed multipart body, an emotion or emotion_strength the service cannot use (invalid-emotion) */
             400: {
                 headers: {
                     [name: string]: unknown;
@@ -394,7 +453,7 @@ export interface operations {
                          * @example unknown-style
                          * @enum {string}
                          */
-                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
+                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-emotion" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
                         /** @example 5f0c6a7e2b8d4c1e9a3f */
                         request_id?: string;
                         /** @description the accepted values, where a field takes one of a list */
@@ -431,7 +490,7 @@ export interface operations {
                          * @example unknown-style
                          * @enum {string}
                          */
-                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
+                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-emotion" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
                         /** @example 5f0c6a7e2b8d4c1e9a3f */
                         request_id?: string;
                         /** @description the accepted values, where a field takes one of a list */
@@ -468,7 +527,7 @@ export interface operations {
                          * @example unknown-style
                          * @enum {string}
                          */
-                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
+                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-emotion" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
                         /** @example 5f0c6a7e2b8d4c1e9a3f */
                         request_id?: string;
                         /** @description the accepted values, where a field takes one of a list */
@@ -505,7 +564,7 @@ export interface operations {
                          * @example unknown-style
                          * @enum {string}
                          */
-                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
+                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-emotion" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
                         /** @example 5f0c6a7e2b8d4c1e9a3f */
                         request_id?: string;
                         /** @description the accepted values, where a field takes one of a list */
@@ -542,7 +601,7 @@ export interface operations {
                          * @example unknown-style
                          * @enum {string}
                          */
-                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
+                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-emotion" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
                         /** @example 5f0c6a7e2b8d4c1e9a3f */
                         request_id?: string;
                         /** @description the accepted values, where a field takes one of a list */
@@ -579,7 +638,7 @@ export interface operations {
                          * @example unknown-style
                          * @enum {string}
                          */
-                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
+                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-emotion" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
                         /** @example 5f0c6a7e2b8d4c1e9a3f */
                         request_id?: string;
                         /** @description the accepted values, where a field takes one of a list */
@@ -616,7 +675,7 @@ export interface operations {
                          * @example unknown-style
                          * @enum {string}
                          */
-                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
+                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-emotion" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
                         /** @example 5f0c6a7e2b8d4c1e9a3f */
                         request_id?: string;
                         /** @description the accepted values, where a field takes one of a list */
@@ -653,7 +712,7 @@ export interface operations {
                          * @example unknown-style
                          * @enum {string}
                          */
-                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
+                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-emotion" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
                         /** @example 5f0c6a7e2b8d4c1e9a3f */
                         request_id?: string;
                         /** @description the accepted values, where a field takes one of a list */
@@ -722,7 +781,7 @@ export interface operations {
                          * @example unknown-style
                          * @enum {string}
                          */
-                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
+                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-emotion" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
                         /** @example 5f0c6a7e2b8d4c1e9a3f */
                         request_id?: string;
                         /** @description the accepted values, where a field takes one of a list */
@@ -759,7 +818,7 @@ export interface operations {
                          * @example unknown-style
                          * @enum {string}
                          */
-                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
+                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-emotion" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
                         /** @example 5f0c6a7e2b8d4c1e9a3f */
                         request_id?: string;
                         /** @description the accepted values, where a field takes one of a list */
@@ -835,7 +894,7 @@ export interface operations {
                          * @example unknown-style
                          * @enum {string}
                          */
-                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
+                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-emotion" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
                         /** @example 5f0c6a7e2b8d4c1e9a3f */
                         request_id?: string;
                         /** @description the accepted values, where a field takes one of a list */
@@ -872,7 +931,7 @@ export interface operations {
                          * @example unknown-style
                          * @enum {string}
                          */
-                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
+                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-emotion" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
                         /** @example 5f0c6a7e2b8d4c1e9a3f */
                         request_id?: string;
                         /** @description the accepted values, where a field takes one of a list */
@@ -909,7 +968,7 @@ export interface operations {
                          * @example unknown-style
                          * @enum {string}
                          */
-                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
+                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-emotion" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
                         /** @example 5f0c6a7e2b8d4c1e9a3f */
                         request_id?: string;
                         /** @description the accepted values, where a field takes one of a list */
@@ -946,7 +1005,7 @@ export interface operations {
                          * @example unknown-style
                          * @enum {string}
                          */
-                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
+                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-emotion" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
                         /** @example 5f0c6a7e2b8d4c1e9a3f */
                         request_id?: string;
                         /** @description the accepted values, where a field takes one of a list */
@@ -1025,7 +1084,7 @@ export interface operations {
                          * @example unknown-style
                          * @enum {string}
                          */
-                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
+                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-emotion" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
                         /** @example 5f0c6a7e2b8d4c1e9a3f */
                         request_id?: string;
                         /** @description the accepted values, where a field takes one of a list */
@@ -1082,7 +1141,7 @@ export interface operations {
                          * @example unknown-style
                          * @enum {string}
                          */
-                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
+                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-emotion" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
                         /** @example 5f0c6a7e2b8d4c1e9a3f */
                         request_id?: string;
                         /** @description the accepted values, where a field takes one of a list */
@@ -1142,7 +1201,7 @@ export interface operations {
                          * @example unknown-style
                          * @enum {string}
                          */
-                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
+                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-emotion" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
                         /** @example 5f0c6a7e2b8d4c1e9a3f */
                         request_id?: string;
                         /** @description the accepted values, where a field takes one of a list */
@@ -1179,7 +1238,7 @@ export interface operations {
                          * @example unknown-style
                          * @enum {string}
                          */
-                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
+                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-emotion" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
                         /** @example 5f0c6a7e2b8d4c1e9a3f */
                         request_id?: string;
                         /** @description the accepted values, where a field takes one of a list */
@@ -1216,7 +1275,7 @@ export interface operations {
                          * @example unknown-style
                          * @enum {string}
                          */
-                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
+                        kind?: "audio-too-long" | "audio-too-short" | "bad-template" | "internal-error" | "invalid-emotion" | "invalid-field" | "invalid-multipart" | "invalid-text" | "invalid-words" | "missing-audio" | "no-model" | "not-ready" | "queue-full" | "request-timeout" | "shutting-down" | "timeout" | "unauthorized" | "unknown-backend" | "unknown-format" | "unknown-style" | "unreadable-audio" | "unsupported-content" | "unsupported-media-type" | "upload-too-large" | "worker-crashed";
                         /** @example 5f0c6a7e2b8d4c1e9a3f */
                         request_id?: string;
                         /** @description the accepted values, where a field takes one of a list */

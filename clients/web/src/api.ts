@@ -4,6 +4,23 @@ export type Backend = 'model' | 'procedural';
 export type Format = 'glb' | 'usdz' | 'npz' | 'json';
 export type Style = string | Record<string, number> | null;
 
+/** The emotion field: 'auto', 'neutral', one of the ten names, a mix, or time codes (what the server reports back). */
+export type EmotionSpec = string | Record<string, number> | EmotionKey[];
+
+/** One time code of an emotion track: from `time` seconds on, this mix (`{}`: neutral). */
+export interface EmotionKey {
+  time: number;
+  emotion: string | Record<string, number>;
+}
+
+/** The emotion the server used (its X-Emotion header). */
+export interface EmotionReport {
+  source: 'auto' | 'request' | 'neutral';
+  strength: number;
+  track: EmotionKey[];
+  applied_by: 'network' | 'rig' | null;
+}
+
 export interface Word {
   word: string;
   start: number;
@@ -17,6 +34,9 @@ export interface AnimateInputs {
   text: string;
   style: Style;
   backend: Backend;
+  emotion: EmotionSpec;
+  /** 0–1: scales every emotion weight. */
+  emotionStrength: number;
   avatar: File | null;
 }
 
@@ -31,6 +51,8 @@ export interface AnimateResult {
   /** The avatar's morph targets that no channel drives, and the channels the avatar has no target for. */
   avatarUnmatched: string[] | null;
   avatarMissing: string[] | null;
+  /** What the server used; null when it did not say (an older server, or too many time codes for a header). */
+  emotion: EmotionReport | null;
   filename: string;
 }
 
@@ -82,6 +104,18 @@ export function styleField(first: string, second: string, mix: number): Style {
   return weights;
 }
 
+/** A short text of an emotion report: where it came from and each time code's mix, e.g. "auto: 0.5 s joy 0.3". */
+export function describeEmotion(report: EmotionReport): string {
+  const mix = (m: string | Record<string, number>) => {
+    if (typeof m === 'string') return m;
+    const parts = Object.entries(m).map(([name, weight]) => `${name} ${weight.toFixed(2)}`);
+    return parts.length ? parts.join(' + ') : 'neutral';
+  };
+  const keys = report.track.map((k) => (report.track.length > 1 ? `${k.time.toFixed(2)} s ${mix(k.emotion)}` : mix(k.emotion)));
+  const by = report.applied_by ? `, drawn by the ${report.applied_by}` : '';
+  return `Emotion (${report.source}, strength ${report.strength.toFixed(2)}${by}): ${keys.join('; ')}`;
+}
+
 export function animateForm(inputs: AnimateInputs, format: Format): FormData {
   const form = new FormData();
   form.append('audio', inputs.audio, inputs.audioName);
@@ -90,6 +124,8 @@ export function animateForm(inputs: AnimateInputs, format: Format): FormData {
     form.append('style', typeof inputs.style === 'string' ? inputs.style : JSON.stringify(inputs.style));
   }
   form.append('backend', inputs.backend);
+  form.append('emotion', typeof inputs.emotion === 'string' ? inputs.emotion : JSON.stringify(inputs.emotion));
+  form.append('emotion_strength', String(inputs.emotionStrength));
   form.append('format', format);
   // glb: morph targets of the 52 blendshapes (small, and what an avatar is driven by); other formats: all arrays.
   form.append('content', format === 'glb' ? 'weights' : 'all');
@@ -113,6 +149,7 @@ export async function animate(inputs: AnimateInputs, format: Format, signal?: Ab
     blendshapeNames: (h.get('X-Blendshape-Names') ?? '').split(',').filter(Boolean),
     avatarUnmatched: unmatched === null ? null : jsonHeader<string[]>(h, 'X-Avatar-Unmatched', []),
     avatarMissing: unmatched === null ? null : jsonHeader<string[]>(h, 'X-Avatar-Missing', []),
+    emotion: jsonHeader<EmotionReport | null>(h, 'X-Emotion', null),
     filename: /filename="([^"]+)"/.exec(disposition)?.[1] ?? `speechmesh.${format}`,
   };
 }

@@ -1,6 +1,9 @@
 // The demo page: pick speech, a transcript and a style, animate, and watch the head speak in sync with the audio.
 import './style.css';
-import { animate, ApiError, fetchStyles, styleField, type AnimateInputs, type Backend, type Format, type Word } from './api';
+import {
+  animate, ApiError, describeEmotion, fetchStyles, styleField,
+  type AnimateInputs, type Backend, type EmotionReport, type Format, type Word,
+} from './api';
 import { Recorder } from './audio';
 import { CURVE_NAMES, CurvesPlot } from './curves';
 import { Timeline } from './timeline';
@@ -20,6 +23,10 @@ const ui = {
   mixRow: $('mix-row'),
   mix: $<HTMLInputElement>('mix'),
   mixValue: $('mix-value'),
+  emotion: $<HTMLSelectElement>('emotion'),
+  emotionStrength: $<HTMLInputElement>('emotion-strength'),
+  emotionStrengthValue: $('emotion-strength-value'),
+  emotionReport: $('emotion-report'),
   avatarFile: $<HTMLInputElement>('avatar-file'),
   avatarClear: $<HTMLButtonElement>('avatar-clear'),
   animate: $<HTMLButtonElement>('animate'),
@@ -42,10 +49,13 @@ interface DemoState {
   fps: number;
   words: Word[];
   notes: string[];
+  emotion: EmotionReport | null; // what the server reports it used
   avatar: { name: string; unmatched: string[]; missing: string[] } | null;
 }
 
-const state: DemoState = { status: 'idle', error: null, requests: 0, duration: 0, fps: 0, words: [], notes: [], avatar: null };
+const state: DemoState = {
+  status: 'idle', error: null, requests: 0, duration: 0, fps: 0, words: [], notes: [], emotion: null, avatar: null,
+};
 let audio: { blob: Blob; name: string } | null = null;
 let avatar: File | null = null;
 let shown: { inputs: AnimateInputs; glb: ArrayBuffer; filename: string } | null = null;
@@ -86,6 +96,8 @@ function inputs(): AnimateInputs {
     text: ui.text.value,
     style: styleField(ui.styleA.value, ui.styleB.value, Number(ui.mix.value)),
     backend: ui.backend.value as Backend,
+    emotion: ui.emotion.value,
+    emotionStrength: Number(ui.emotionStrength.value),
     avatar,
   };
 }
@@ -110,6 +122,7 @@ async function run(request: AnimateInputs): Promise<void> {
       fps: result.fps,
       words: result.words,
       notes: result.notes,
+      emotion: result.emotion,
       avatar: request.avatar
         ? { name: request.avatar.name, unmatched: result.avatarUnmatched ?? [], missing: result.avatarMissing ?? [] }
         : null,
@@ -117,6 +130,8 @@ async function run(request: AnimateInputs): Promise<void> {
     timeline.show(result.words, duration, result.wordsOmitted ?? '');
     curves.show(CURVE_NAMES.map((n) => viewer.curve(n)), duration);
     showAvatarReport();
+    ui.emotionReport.textContent = result.emotion ? describeEmotion(result.emotion) : '';
+    ui.emotionReport.hidden = !result.emotion;
     ui.scrub.max = String(duration);
     ui.scrub.disabled = ui.play.disabled = false;
     ui.downloads.hidden = false;
@@ -220,6 +235,9 @@ ui.backend.addEventListener('change', () => loadStyles().catch(showError));
 ui.styleA.addEventListener('change', updateMix);
 ui.styleB.addEventListener('change', updateMix);
 ui.mix.addEventListener('input', updateMix);
+ui.emotionStrength.addEventListener('input', () => {
+  ui.emotionStrengthValue.textContent = Number(ui.emotionStrength.value).toFixed(2);
+});
 
 ui.form.addEventListener('submit', (event) => {
   event.preventDefault();

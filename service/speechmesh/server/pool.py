@@ -304,15 +304,19 @@ def _light(fmt: str, content: str) -> bool:
 
 
 def warm_up(pipeline: Pipeline) -> None:
-    """One short request per backend through every stage this process runs: decoders, text model, first call."""
+    """One short request per backend through every stage this process runs: decoders, text model, first call.
+
+    Both ask for ``emotion="auto"`` with words, so auto mode's first call (loading the VADER lexicon, about a second)
+    is paid here, not by the first real request.
+    """
     from ..audio import Audio
 
     rng = np.random.default_rng(0)
     audio = Audio((0.05 * rng.standard_normal(16000)).astype(np.float32))
     words = [{"word": "hello", "start": 0.2, "end": 0.6}]
     for backend in ("model", "procedural") if pipeline.has_model else ("procedural",):
-        pipeline.prepare(AnimateRequest(audio=audio, text="hello", backend=backend, transcribe=False))
-        pipeline.prepare(AnimateRequest(audio=audio, words=words, backend=backend))
+        pipeline.prepare(AnimateRequest(audio=audio, text="hello", backend=backend, transcribe=False, emotion="auto"))
+        pipeline.prepare(AnimateRequest(audio=audio, words=words, backend=backend, emotion="auto"))
 
 
 def _warm_model(pipeline: Pipeline) -> None:

@@ -108,6 +108,12 @@ KINDS: dict[str, tuple[int, str, str]] = {
         "The style is not one of the model's (GET /v1/styles), or a mix's "
         "weights are not non-negative and summing to 1.",
     ),
+    "invalid-emotion": (
+        400,
+        "Bad emotion",
+        "`emotion` must be auto, neutral, one of the ten emotion names, a JSON mix of them with weights 0–1, or a "
+        "JSON list of {time, emotion} time codes, increasing and inside the audio; `emotion_strength` is 0–1.",
+    ),
     "unknown-format": (400, "Unknown format", "The output format is not one the service writes."),
     "unsupported-content": (
         400,

@@ -31,6 +31,7 @@ from starlette.formparsers import MultiPartException, MultiPartParser
 from starlette.requests import ClientDisconnect
 
 from ...animation import Animation
+from ...emotion import AUTO, EMOTION_NAMES, InvalidEmotionError, check_strength, parse_emotion
 from ...errors import InvalidTextError, SpeechmeshError, UnknownStyleError
 from ...exporters import CONTENTS, FORMATS, MEDIA_TYPES, Encoded
 from ...exporters import check_format as _check_format
@@ -52,7 +53,7 @@ MAX_HEADER_NOTES = 4000  # characters of notes JSON in X-Notes; the notes that d
 MAX_HEADER_JSON = 6000  # bytes of words JSON that still go in a header; longer lists are only in json/npz bodies
 RESULT_HEADERS = ["X-Request-ID", "X-Frame-Count", "X-FPS", "X-Duration", "X-Shape", "X-Content", "X-Model",
                   "X-Backend", "X-Blendshape-Names", "X-Word-Source", "X-Text-Used", "X-Words", "X-Words-Omitted",
-                  "X-Notes", "X-Notes-Omitted", "X-Bilabials-Closed", "X-Avatar-Unmatched", "X-Avatar-Missing",
+                  "X-Notes", "X-Notes-Omitted", "X-Bilabials-Closed", "X-Emotion", "X-Emotion-Omitted", "X-Avatar-Unmatched", "X-Avatar-Missing",
                   "X-Avatar-Unmatched-Omitted", "X-Avatar-Missing-Omitted", "Server-Timing", "Retry-After", "Content-Disposition"]  # fmt: skip
 
 # --- the request: typed models, the schema generated from them --------------------------------------------------
@@ -60,6 +61,14 @@ RESULT_HEADERS = ["X-Request-ID", "X-Frame-Count", "X-FPS", "X-Duration", "X-Sha
 WORDS_EXAMPLE = [{"word": "go", "start": 0.45, "end": 0.7}, {"word": "forward", "start": 0.7, "end": 1.2}]
 WORDS_DOC = ("word timestamps instead of a transcript: a list of {word, start, end} in seconds; starts "
              "non-decreasing, start < end, inside the audio")  # fmt: skip
+EMOTION_EXAMPLE = [{"time": 0.0, "emotion": {"joy": 0.8}}, {"time": 1.0, "emotion": {"sadness": 0.5}}]
+EMOTION_DOC = ("the emotion to animate: 'auto' (the default: read per phrase from the voice and the words), 'neutral', "
+               "one of A2F-3D's ten names (amazement, anger, cheekiness, disgust, fear, grief, joy, outofbreath, pain, "
+               "sadness) at 1.0, a mix of them as JSON weights 0–1 such as {\"joy\": 0.6, \"amazement\": 0.3}, or a "
+               "JSON list of time codes [{time, emotion}] in seconds, increasing, inside the audio, interpolated "
+               "between them; the response reports what was used (X-Emotion, and metadata.emotion in json/npz), in "
+               "the time-coded form this field takes back")  # fmt: skip
+EMOTION_STRENGTH_DOC = "0–1: scales every emotion weight (auto's and yours); 0 animates without emotion"
 STYLE_DOC = ("a speaking style name (GET /v1/styles), or a mix as JSON weights that sum to 1; default: the even mix "
              "of the model's styles (procedural: neutral)")  # fmt: skip
 
@@ -114,6 +123,16 @@ class _Fields(BaseModel):
                              "false: animate from the audio alone", examples=[False])  # fmt: skip
     blinks: bool = Field(False, description="add seeded natural blinks", examples=[True])
     seed: int = Field(0, ge=0, le=2**32 - 1, description="seed of the blinks", examples=[0])
+    # The range is checked with the emotion (invalid-emotion, 400, as gRPC's INVALID_ARGUMENT), not by pydantic.
+    emotion_strength: float = Field(1.0, description=EMOTION_STRENGTH_DOC, examples=[0.7],
+                                    json_schema_extra={"minimum": 0, "maximum": 1})  # fmt: skip
+
+
+class EmotionKey(BaseModel):
+    """One time code of a time-coded ``emotion``: from ``time`` (seconds) on, this emotion (a name or a mix)."""
+
+    time: float
+    emotion: str | dict[str, float]
 
 
 class AnimateOptions(_Fields):
@@ -125,6 +144,8 @@ class AnimateOptions(_Fields):
     )
     style: Annotated[Any, schema_of(str | dict[str, float] | None)] = Field(
         None, description=STYLE_DOC, examples=["neutral"])  # fmt: skip
+    emotion: Annotated[Any, schema_of(str | dict[str, float] | list[EmotionKey] | None)] = Field(
+        None, description=EMOTION_DOC, examples=["joy", {"joy": 0.6, "amazement": 0.3}, EMOTION_EXAMPLE])  # fmt: skip
 
 
 class AnimateForm(_Fields):
@@ -136,6 +157,8 @@ class AnimateForm(_Fields):
                                  "lists the targets nothing drives)")  # fmt: skip
     words: str | None = Field(None, description=WORDS_DOC + ", as JSON text", examples=[json.dumps(WORDS_EXAMPLE)])
     style: str | None = Field(None, description=STYLE_DOC, examples=["neutral", '{"calm": 0.5, "lively": 0.5}'])
+    emotion: str | None = Field(None, description=EMOTION_DOC + " (mixes and lists as JSON text)",
+                                examples=["joy", '{"joy": 0.6, "amazement": 0.3}', json.dumps(EMOTION_EXAMPLE)])  # fmt: skip
 
 
 class AnimateJSON(AnimateOptions):
@@ -408,6 +431,13 @@ def result_headers(animation: Animation, encoded: Encoded, content: str, request
     else:
         headers["X-Words-Omitted"] = (f"{len(meta.get('words', []))} words are too many for a header; the json and npz "
                                       "formats carry them all")  # fmt: skip
+    if meta.get("emotion") is not None:
+        emotion = _ascii_json(meta["emotion"])
+        if len(emotion) <= MAX_HEADER_JSON:
+            headers["X-Emotion"] = emotion
+        else:
+            headers["X-Emotion-Omitted"] = (f"{len(meta['emotion']['track'])} emotion time codes are too many for a "
+                                            "header; the json and npz formats carry them all")  # fmt: skip
     timings = {k: v for k, v in meta.get("timings", {}).items() if k != "batch_size"}
     headers["Server-Timing"] = ", ".join(f"{k};dur={1e3 * float(v):.1f}" for k, v in timings.items())
     return headers
@@ -423,6 +453,7 @@ def request_metadata(animation: Animation, request_id: str) -> dict[str, Any]:
         "unaligned_words",
         "notes",
         "bilabials_closed",
+        "emotion",
         "timings",
     )
     return {"request_id": request_id, **{k: meta.get(k) for k in keys}}
@@ -444,6 +475,28 @@ def annotate(encoded: Encoded, animation: Animation, request_id: str) -> bytes:
     return data
 
 
+def _emotion_problem(exc: InvalidEmotionError, name: str) -> InvalidEmotionError:
+    """``exc`` with the field it is about in ``errors`` and, for ``emotion``, the names it takes in ``valid``."""
+    exc.errors = [{"field": name, "message": str(exc)}]  # type: ignore[attr-defined]
+    if name == "emotion":
+        exc.valid = [AUTO, *EMOTION_NAMES]  # type: ignore[attr-defined]
+    return exc
+
+
+def check_emotion(spec: Any, strength: float) -> Any:
+    """The request's emotion as the pipeline takes it (None: auto), checked before it takes a place in the queue:
+    names, weights, JSON and the order of time codes here; time codes past the audio's end once it is decoded."""
+    try:
+        check_strength(strength)
+    except InvalidEmotionError as exc:
+        raise _emotion_problem(exc, "emotion_strength") from None
+    try:
+        parse_emotion(spec)
+    except InvalidEmotionError as exc:
+        raise _emotion_problem(exc, "emotion") from None
+    return AUTO if spec is None else spec
+
+
 # --- the route --------------------------------------------------------------------------------------------------
 
 _HEADER_DOCS = {
@@ -460,6 +513,9 @@ _HEADER_DOCS = {
     "X-Notes-Omitted": "how many notes did not fit in X-Notes (sent only when some did not; json and npz bodies "
     "carry them all)",
     "X-Bilabials-Closed": "how many bilabials (P, B, M) the lip-closure constraint shut the lips over",
+    "X-Emotion": "the emotion used, as JSON {source: auto, request or neutral; strength; track: the time codes "
+    "[{time, emotion}] (what `emotion` takes, so it can be sent back changed); applied_by: network, rig or null}",
+    "X-Emotion-Omitted": "why X-Emotion is absent: too many time codes for a header (json and npz bodies carry them)",
     "Server-Timing": "milliseconds per stage: queue, decode, mel, alignment, text_model, model, encode",
 }
 ANIMATE_RESPONSES: dict[int | str, dict[str, Any]] = {
@@ -473,7 +529,8 @@ ANIMATE_RESPONSES: dict[int | str, dict[str, Any]] = {
         },
     },
     400: problem_doc("bad input: no audio, too short, bad words, unknown style, format, content or backend, a "
-                     "transcript too long or not UTF-8, a malformed multipart body"),
+                     "transcript too long or not UTF-8, a malformed multipart body, an emotion or emotion_strength "
+                     "the service cannot use (invalid-emotion)"),
     401: problem_doc("an API key is required"),
     408: problem_doc("the request body stopped arriving (or arrived too slowly)"),
     413: problem_doc("the upload or the audio is too large"),
@@ -498,8 +555,10 @@ async def animate(request: Request, upload: Annotated[AnimateUpload, Depends(rea
         raise InvalidFieldError(f"an avatar is animated into its own glb file; send format glb, not {fmt}.")
     check_content(opts.content)
     backend = resolve_backend(opts.backend, settings.backend, pool.pipeline.has_model)
+    emotion = check_emotion(opts.emotion, opts.emotion_strength)
     job = AnimateRequest(audio=audio, text=opts.text or None, words=opts.words, style=opts.style,
-                         backend=backend, transcribe=opts.transcribe, blinks=opts.blinks, seed=opts.seed)  # type: ignore[arg-type]  # fmt: skip
+                         backend=backend, transcribe=opts.transcribe, blinks=opts.blinks, seed=opts.seed,
+                         emotion=emotion, emotion_strength=opts.emotion_strength)  # type: ignore[arg-type]  # fmt: skip
     try:
         animation = await _unless_disconnected(pool.submit(job, time.monotonic() + settings.request_timeout),
                                                request)  # fmt: skip
@@ -508,6 +567,8 @@ async def animate(request: Request, upload: Annotated[AnimateUpload, Depends(rea
     except UnknownStyleError as exc:
         exc.valid = pool.pipeline.styles(backend)  # type: ignore[attr-defined]
         raise
+    except InvalidEmotionError as exc:  # only the audio's length is checked after the body: a time code past it
+        raise _emotion_problem(exc, "emotion") from None
     t0 = time.perf_counter()
     encoded = await pool.encode(animation, fmt, opts.content, avatar_glb=upload.avatar)
     animation.metadata["timings"]["encode"] = time.perf_counter() - t0
