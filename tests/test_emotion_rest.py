@@ -233,7 +233,10 @@ def test_worker_processes_and_batches_carry_each_requests_emotion():
         with ThreadPoolExecutor(len(cases)) as ex:
             responses = list(ex.map(lambda e: post(c, emotion=e, emotion_strength="0.9"), cases))
         stats = c.app.state.pool.stats
+        past_end = post(c, emotion='[{"time": 0.0, "emotion": "joy"}, {"time": 9.0, "emotion": "fear"}]')
     assert stats.completed == len(cases)
+    assert past_end.status_code == 400 and "past the end of the audio" in past_end.json()["detail"]
+    assert past_end.json()["errors"][0]["field"] == "emotion"  # raised in a worker process, named here
     for emotion, response in zip(cases, responses, strict=True):
         pooled, _ = weights_of(response)
         alone = reference.run(AnimateRequest(audio=CLIP.read_bytes(), text=TEXT, emotion=emotion, emotion_strength=0.9))
