@@ -21,6 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from rest_common import machine, publish, results_note  # noqa: E402
+
 from shared_data import CORPUS  # noqa: E402
 
 TITLE = "Auto mode: read-speech norms of the arousal cues"

@@ -278,7 +278,9 @@ def test_training_refuses_emotions_on_targets_without_arkit_channels(tmp_path):
     np.save(root / "t.npy", np.zeros((n, 3), np.float32))
     (root / "manifest.jsonl").write_text(json.dumps({"id": "c", "audio": r["file"], "target": "t.npy",
                                                      "split": "train", "fps": 25}) + "\n")  # fmt: skip
-    (root / "dataset.json").write_text(json.dumps({"output_space": "weights", "fps": 25, "basis_names": ["a", "b", "c"]}))
+    (root / "dataset.json").write_text(
+        json.dumps({"output_space": "weights", "fps": 25, "basis_names": ["a", "b", "c"]})
+    )
     with pytest.raises(DatasetError, match="emotion_share needs ARKit-weight targets"):
         train(f"manifest:{root}", tmp_path / "m", TrainSettings(epochs=1, emotion_share=0.5))
     with pytest.raises(ValueError, match="emotion_share must be a probability"):
