@@ -100,6 +100,18 @@ def recipe(card, t: dict) -> list[str]:
     return out
 
 
+def emotion_lines(card, run: dict) -> list[str]:
+    """The emotion run of a model that trained only its emotion input on top of another."""
+    return [
+        f"- **Emotion input** ({card.config.n_emotions} emotions per frame, [docs/emotion.md](../../../../docs/emotion.md)):"
+        f" then {run.get('epochs')} epochs ({fmt(run.get('seconds', 0) / 3600, 2)} h) on the same data training only the"
+        " weights that input adds (`--emotion-only`; every other weight is the model above, so without an emotion this"
+        f" model answers as it did). {run.get('emotion_share', 0):.0%} of the clips got a sampled emotion track and its"
+        f" FACS expression on their targets (`--emotion-share`); learning rate {run.get('lr')}; best validation loss"
+        f" (emotions included) {fmt(run.get('best_val_loss'), 6)} at epoch {run.get('best_epoch')}.",
+    ]
+
+
 def human_motion_section(human: dict, card) -> list[str]:
     s = human["summary"]
     lines = [
@@ -173,6 +185,11 @@ def main(argv: list[str] | None = None) -> int:
     write_card(args.model, card)
 
     t = card.training
+    # A model that trained only its emotion input (``--emotion-only``) keeps every other weight of the model it
+    # started from: its recipe is that model's, plus the emotion run.
+    emotion_run = t if t.get("emotion_only") else None
+    if emotion_run:
+        t = t.get("init_training") or t
     lines = [
         f"# Model card: {card.id}",
         "",
@@ -205,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
         f"- Budget: {t.get('epochs')} epochs of the paper's 100 in {fmt(t.get('seconds', 0) / 3600, 2)} h on one CPU core "
         f"(2-core machine, shared); best validation loss {fmt(t.get('best_val_loss'), 6)} at epoch {t.get('best_epoch')}."
         + (f" {args.budget_note}" if args.budget_note else ""),
+        *(emotion_lines(card, emotion_run) if emotion_run else []),
         "",
         "![Training curve](../../../../docs/images/training_curve.png)",
         "",

@@ -246,24 +246,36 @@ def test_training_with_emotions_teaches_the_input_and_exports_it_to_onnx(tmp_pat
     (root / "manifest.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     (root / "dataset.json").write_text(json.dumps({"output_space": "weights", "fps": 25, "template": "default",
                                                    "basis_names": list(ARKIT_BLENDSHAPES)}))  # fmt: skip
-    out = tmp_path / "model"
-    assert main(["train", "--dataset", f"manifest:{root}", "--out", str(out), "--epochs", "6", "--lr", "1e-2",
-                 "--emotion-share", "1.0", "--cache", str(tmp_path / "cache")]) == 0  # fmt: skip
-    card = read_card(out)
+    common = ["--dataset", f"manifest:{root}", "--emotion-share", "1.0", "--cache", str(tmp_path / "cache")]
+    first = tmp_path / "first"
+    assert main(["train", *common, "--out", str(first), "--epochs", "1"]) == 0
+    card = read_card(first)
     assert card.config.n_emotions == N_EMOTIONS and card.training["emotion_share"] == 1.0
     capsys.readouterr()
-    assert main(["export-onnx", str(out)]) == 0
+    assert main(["export-onnx", str(first)]) == 0
     assert json.loads(capsys.readouterr().out)["max_abs_diff_vs_torch"] <= 1e-4  # with a random emotion input
 
-    pipe = Pipeline(PipelineSettings(model_dir=out))
+    # Only the emotion input's weights trained on: without emotion the model answers exactly as the first did.
+    out = tmp_path / "emotion_only"
+    assert main(["train", *common, "--out", str(out), "--epochs", "10", "--lr", "2e-2", "--init-from", str(first),
+                 "--emotion-only"]) == 0  # fmt: skip
+    assert read_card(out).training["emotion_only"] is True
+    assert main(["export-onnx", str(out)]) == 0
     audio = (SPEECH / rows[0]["audio"]).read_bytes()
-    neutral = pipe.run(AnimateRequest(audio, text=rows[0]["text"], emotion="neutral"))
-    joy = pipe.run(AnimateRequest(audio, text=rows[0]["text"], emotion="joy"))
-    assert joy.metadata["emotion"]["applied_by"] == "network"
+
+    def run(model_dir, emotion):
+        return Pipeline(PipelineSettings(model_dir=model_dir)).run(AnimateRequest(audio, text=rows[0]["text"],
+                                                                                  emotion=emotion))  # fmt: skip
+
+    neutral = run(out, "neutral")
+    assert np.allclose(neutral.weights, run(first, "neutral").weights, atol=1e-5)
     assert neutral.metadata["emotion"] == {"source": "neutral", "strength": 1.0, "applied_by": None,
                                            "track": [{"time": 0.0, "emotion": {}}]}  # fmt: skip
+    joy = run(out, "joy")
+    assert joy.metadata["emotion"]["applied_by"] == "network"
     smile = [INDEX["mouthSmileLeft"], INDEX["mouthSmileRight"], INDEX["cheekSquintLeft"], INDEX["cheekSquintRight"]]
-    assert joy.weights[:, smile].mean() > neutral.weights[:, smile].mean() + 0.05
+    assert joy.weights[:, smile].mean() > neutral.weights[:, smile].mean() + 0.02
+    assert not np.allclose(joy.weights, run(first, "joy").weights, atol=1e-3), "the emotion weights did not train"
 
 
 def test_training_refuses_emotions_on_targets_without_arkit_channels(tmp_path):

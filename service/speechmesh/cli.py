@@ -20,7 +20,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                  "model_id": args.model_id, "val_split": args.val_split, "threads": args.threads,
                  "lip_gap_weight": args.lip_gap_weight, "init_from": args.init_from,
                  "phone_features": True if args.phone_features else None,
-                 "closure_weight": args.closure_weight, "emotion_share": args.emotion_share}  # fmt: skip
+                 "closure_weight": args.closure_weight, "emotion_share": args.emotion_share,
+                 "emotion_only": True if args.emotion_only else None}  # fmt: skip
     if args.config:
         settings = TrainSettings.from_file(args.config, **overrides)
     else:
@@ -209,6 +210,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--emotion-share",
         type=float,
         help="share of clips trained with a sampled emotion input and its expression on the target (0: no input)",
+    )
+    p.add_argument(
+        "--emotion-only",
+        action="store_true",
+        help="train only the emotion input's weights of an --init-from model (its answers without emotion kept)",
     )
     p.add_argument("--out", required=True, help="model directory to write (resumes when it holds a checkpoint)")
     p.add_argument("--epochs", type=int)

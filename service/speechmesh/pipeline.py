@@ -184,7 +184,7 @@ class Pipeline:
             phone_features=backend == "model" and self.predictor.card.config.phone_dim > 0,
         )
         t0 = time.perf_counter()
-        emotion = self._emotion(request, audio, features, fps)
+        emotion = self.emotion_of(request, audio, features, fps)
         timings = {"decode": decode_s, **features.timings, "emotion": time.perf_counter() - t0}
         request = replace(request, backend=backend)
         return Prepared(request, audio, features, style, timings, emotion)
@@ -293,8 +293,9 @@ class Pipeline:
     # --- helpers -------------------------------------------------------------------------------------------
 
     @staticmethod
-    def _emotion(request: AnimateRequest, audio: Audio, features: ClipFeatures, fps: float) -> Emotion:
-        """The request's emotion as frames at the backend's rate; ``auto`` reads it from the voice and words."""
+    def emotion_of(request: AnimateRequest, audio: Audio, features: ClipFeatures, fps: float) -> Emotion:
+        """The request's emotion as frames at the backend's rate; ``auto`` reads it from the voice and words.
+        (``prepare`` calls it; a benchmark may call it to try emotions on one set of features.)"""
         strength = check_strength(request.emotion_strength)
         track = parse_emotion(request.emotion, audio.duration)
         source: EmotionSource = "request"

@@ -70,6 +70,9 @@ class TrainSettings:
     # expression (teacher/expressions.py, the teacher's own rendering) and the network its emotion input, so the
     # model learns to obey one. 0: a model without the emotion input. Needs ARKit-weight targets.
     emotion_share: float = 0.0
+    # Train only what the emotion input adds (its columns of the audio FC and its output layer), every other weight
+    # kept as ``init_from`` has it: with no emotion asked for, the model then answers exactly as that model did.
+    emotion_only: bool = False
 
     def __post_init__(self) -> None:
         if "text_dropout" in self.model:  # where settings files before the split put it
@@ -303,12 +306,34 @@ def warm_start(model: JointAudioTextModel, styles: Sequence[str], model_dir: Pat
     return f"{copied} tensors copied, {len(widened)} widened ({', '.join(widened) or 'none'})"
 
 
-def evaluate_loss(model: JointAudioTextModel, items: Sequence[tuple[Prepared, np.ndarray]]) -> float:
+def freeze_all_but_emotion(model: JointAudioTextModel) -> None:
+    """Leave only the emotion input's weights trainable (``TrainSettings.emotion_only``): the output layer it has
+    and its columns of the audio FC (the rest of that tensor gets a zero gradient, so Adam never moves it)."""
+    e = model.cfg.n_emotions
+    for name, p in model.named_parameters():
+        p.requires_grad_(name in ("emotion_out.weight", "audio_encoder.fc.weight"))
+    if model.audio_encoder is not None:
+        fc = model.audio_encoder.fc.weight
+        keep = torch.zeros_like(fc)
+        keep[:, fc.shape[1] - e :] = 1.0
+        fc.register_hook(lambda grad: grad * keep)
+
+
+def evaluate_loss(model: JointAudioTextModel, items: Sequence[tuple[Prepared, np.ndarray]],
+                  emotion: tuple[Sequence[str], float, int, float] | None = None) -> float:  # fmt: skip
+    """Mean MSE over the valid frames of ``items``. ``emotion`` (basis names, share, seed, fps): the same share of
+    clips gets a sampled emotion as in training, drawn the same way every epoch, so the score covers the input."""
     model.eval()
     total, frames = 0.0, 0
+    rng = np.random.default_rng([emotion[2], 0]) if emotion else None
     with torch.inference_mode():
         for prepared, style in items:
-            batch = collate([(prepared.features, style)])
+            if emotion:
+                names, share, _, fps = emotion
+                (frames_in,), (prepared,) = emotion_batch([prepared], names, share, rng, fps)
+                batch = collate([(prepared.features, style, frames_in)])
+            else:
+                batch = collate([(prepared.features, style)])
             pred = model(*to_tensors(batch))
             known = int(np.isfinite(prepared.target).all(axis=1).sum())
             loss = masked_mse(pred, padded_targets([prepared]), torch.from_numpy(batch.lengths))
@@ -376,7 +401,12 @@ def train(
     if settings.init_from:
         copied = warm_start(model, styles, Path(settings.init_from))
         log(f"warm start from {settings.init_from}: {copied}")
-    optimiser = torch.optim.Adam(model.parameters(), lr=settings.lr)
+    if settings.emotion_only:
+        if not (settings.init_from and cfg.n_emotions):
+            raise DatasetError("emotion_only trains the emotion input of a warm-started model: give init_from "
+                               "and an emotion_share above 0.")  # fmt: skip
+        freeze_all_but_emotion(model)
+    optimiser = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=settings.lr)
     state = {"epoch": 0, "best_val": math.inf, "best_epoch": 0, "history": [], "seconds": 0.0}
     ckpt_path = out / CHECKPOINT_FILE
     if resume and ckpt_path.is_file():
@@ -444,7 +474,10 @@ def train(
             losses.append(loss.item())
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.5f}")
         train_loss = float(np.mean(losses))
-        val_loss = evaluate_loss(model, val_items) if val_items else train_loss
+        val_emotion = (
+            (dataset.basis_names, settings.emotion_share, settings.seed, settings.fps) if cfg.n_emotions else None
+        )
+        val_loss = evaluate_loss(model, val_items, val_emotion) if val_items else train_loss
         state["seconds"] += time.perf_counter() - started
         state["epoch"] = epoch
         state["history"].append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss})
@@ -468,6 +501,8 @@ def train(
             log(f"validation loss has not improved for {settings.patience} epochs; stopping")
             break
     card.training = training_summary(dataset_spec, settings, train_items, val_items, state)
+    if settings.init_from:  # the lineage: how the weights this run started from were trained
+        card.training["init_training"] = read_card(Path(settings.init_from)).training
     best = read_card(out)
     best.training = card.training
     write_card(out, best)
@@ -491,6 +526,7 @@ def training_summary(spec: str, settings: TrainSettings, train_items, val_items,
         "phone_features": settings.phone_features,
         "closure_weight": settings.closure_weight,
         "emotion_share": settings.emotion_share,
+        "emotion_only": settings.emotion_only,
         "init_from": settings.init_from,
         "seed": settings.seed,
         "history": state["history"],

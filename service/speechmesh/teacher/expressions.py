@@ -38,7 +38,7 @@ class Expression:
 EXPRESSIONS: dict[str, Expression] = {
     "amazement": Expression(  # surprise
         "AU1 inner brow raise, AU2 outer brow raise, AU5 upper lid raise, AU26 jaw drop",
-        {"browInnerUp": 0.45, "browOuterUp*": 0.75, "eyeWide*": 0.55, "jawOpen": 0.12},
+        {"browInnerUp": 0.45, "browOuterUp*": 0.75, "eyeWide*": 0.55, "jawOpen": 0.08},
         ("browInnerUp", "browOuterUp*", "eyeWide*"),
     ),
     "anger": Expression(
@@ -90,13 +90,13 @@ EXPRESSIONS: dict[str, Expression] = {
     "outofbreath": Expression(  # mouth-breathing effort
         "AU25/AU26 lips part and jaw drop, AU38 nostril dilate, AU1 inner brow raise, AU43 eyes half shut",
         {
-            "jawOpen": 0.2,
-            "mouthLowerDown*": 0.2,
-            "noseSneer*": 0.25,
+            "jawOpen": 0.1,
+            "mouthLowerDown*": 0.12,
+            "noseSneer*": 0.3,
             "browInnerUp": 0.3,
             "eyeBlink*": 0.2,
             "cheekPuff": 0.15,
-        },
+        },  # fmt: skip
         ("noseSneer*", "browInnerUp", "eyeBlink*", "cheekPuff"),
     ),  # fmt: skip
     "pain": Expression(  # Prkachin and Solomon's pain expression
