@@ -2,7 +2,7 @@
 
 The voice gives arousal, the words valence (Russell's circumplex): for each intonational phrase (words split at
 pauses, as the teacher's emphasis is) four cues of vocal arousal, each as a z-score against read speech
-(``VOICE_NORMS``: medians and spreads over the 433 read clips of the training corpus, measured by
+(``VOICE_NORMS``: medians and spreads over the phrases of the real corpus's read clips, measured by
 ``benchmarks/emotion_calibration.py``):
 
 * pitch range: the 10th to 90th percentile of the phrase's f0 in semitones (YIN, as the teacher measures it);
@@ -31,10 +31,10 @@ from .words import Phone, Word
 
 # Read-speech norms of the four cues (median, robust spread), from benchmarks/emotion_calibration.py.
 VOICE_NORMS: dict[str, tuple[float, float]] = {
-    "pitch_range": (7.5, 2.9),  # semitones
-    "loudness_range": (20.9, 3.8),  # dB
-    "effort": (-17.6, 5.2),  # dB of the voiced spectrum above 1 kHz against below
-    "rate": (4.4, 0.84),  # vowels per second
+    "pitch_range": (7.5, 3.0),  # semitones
+    "loudness_range": (20.7, 3.7),  # dB
+    "effort": (-17.6, 5.3),  # dB of the voiced spectrum above 1 kHz against below
+    "rate": (4.5, 0.83),  # vowels per second
 }
 CUE_WEIGHTS: dict[str, float] = {"pitch_range": 0.3, "loudness_range": 0.2, "effort": 0.35, "rate": 0.15}
 AROUSAL_SCALE = 1.5  # z-units of the weighted cues that make arousal ±0.76 (tanh)
@@ -43,7 +43,7 @@ MAX_WEIGHT = 0.8  # the most auto mode gives any emotion
 CALM_SHARE = 0.6  # low arousal reads as sadness at this share of its strength (calm is not grief)
 EFFORT_SPLIT_HZ = 1000.0
 PHRASE_PAUSE_S = 0.25
-FPS = 100.0  # cue frames per second
+FPS = 50.0  # cue frames per second (20 ms: pitch and loudness ranges need no finer)
 
 
 def infer_emotion(audio: Audio, words: Sequence[Word], phones: Sequence[Phone],
@@ -92,12 +92,10 @@ def phrase_valences(words: Sequence[Word], spans: Sequence[tuple[float, float]])
 def voice_cues(audio: Audio, phones: Sequence[Phone], spans: Sequence[tuple[float, float]],
                mel: np.ndarray | None, mel_fps: float) -> list[dict[str, float]]:  # fmt: skip
     """The arousal cues of each phrase (NaN where a cue cannot be measured, e.g. rate without phones)."""
-    from .teacher.upper_face import pitch_semitones
-
     n = max(1, int(round(audio.duration * FPS)))
     times = (np.arange(n) + 0.5) / FPS
     level = 20.0 * np.log10(np.maximum(loudness_envelope(audio, FPS, window_s=0.04), 1e-7) / TARGET_RMS)
-    pitch = pitch_semitones(audio, phones, times, level, FPS)
+    pitch = semitones(audio, phones, times, level)
     effort = _effort(mel) if mel is not None else None
     vowels = np.array([(p.start + p.end) / 2 for p in phones if p.phone[:1] in "AEIOU"])
     out = []
@@ -118,6 +116,37 @@ def voice_cues(audio: Audio, phones: Sequence[Phone], spans: Sequence[tuple[floa
             sel = effort[(mid >= a) & (mid < b) & loud]
             cues["effort"] = float(np.median(sel)) if sel.size >= 3 else np.nan
         out.append(cues)
+    return out
+
+
+def semitones(audio: Audio, phones: Sequence[Phone], times: np.ndarray, level_db: np.ndarray) -> np.ndarray:
+    """f0 at each cue frame (``FPS``) in semitones from the clip's median; NaN where unvoiced or an octave error.
+
+    The teacher's YIN and its settings (``upper_face``), one pitch frame per cue frame (so no pooling): voiced
+    where loud and, given phones, inside a voiced phone."""
+    from .teacher.pitch import yin
+    from .teacher.upper_face import F0_MAX, F0_MIN, MAX_SEMITONES
+    from .teacher.visemes import VOICED, normalise_phone
+
+    sr = int(audio.sample_rate)
+    frame_length = 1 << int(np.ceil(np.log2(2.5 * sr / F0_MIN)))
+    out = np.full(len(times), np.nan)
+    if len(audio.samples) < frame_length:
+        return out
+    f0 = yin(audio.samples, fmin=F0_MIN, fmax=F0_MAX, sr=sr, frame_length=frame_length,
+             hop_length=max(1, round(sr / FPS)), center=True)[: len(times)]  # fmt: skip
+    voiced = level_db[: len(f0)] > -30.0
+    if phones:
+        inside = np.zeros(len(f0), dtype=bool)
+        for p in phones:
+            if normalise_phone(p.phone) in VOICED:
+                inside |= (times[: len(f0)] >= p.start) & (times[: len(f0)] < p.end)
+        voiced &= inside
+    if voiced.sum() < 3:
+        return out
+    st = 12.0 * np.log2(f0 / np.median(f0[voiced]))
+    voiced &= np.abs(st) <= MAX_SEMITONES
+    out[: len(f0)] = np.where(voiced, st, np.nan)
     return out
 
 

@@ -37,8 +37,8 @@ class Expression:
 
 EXPRESSIONS: dict[str, Expression] = {
     "amazement": Expression(  # surprise
-        "AU1 inner brow raise, AU2 outer brow raise, AU5 upper lid raise, AU26 jaw drop",
-        {"browInnerUp": 0.45, "browOuterUp*": 0.75, "eyeWide*": 0.55, "jawOpen": 0.08},
+        "AU1 inner brow raise, AU2 outer brow raise, AU5 upper lid raise (AU26 jaw drop left to the speech)",
+        {"browInnerUp": 0.45, "browOuterUp*": 0.75, "eyeWide*": 0.55},
         ("browInnerUp", "browOuterUp*", "eyeWide*"),
     ),
     "anger": Expression(
@@ -87,16 +87,9 @@ EXPRESSIONS: dict[str, Expression] = {
         {"cheekSquint*": 0.6, "mouthSmile*": 0.7, "eyeSquint*": 0.3, "mouthDimple*": 0.2},
         ("cheekSquint*", "mouthSmile*"),
     ),
-    "outofbreath": Expression(  # mouth-breathing effort
-        "AU25/AU26 lips part and jaw drop, AU38 nostril dilate, AU1 inner brow raise, AU43 eyes half shut",
-        {
-            "jawOpen": 0.1,
-            "mouthLowerDown*": 0.12,
-            "noseSneer*": 0.3,
-            "browInnerUp": 0.3,
-            "eyeBlink*": 0.2,
-            "cheekPuff": 0.15,
-        },  # fmt: skip
+    "outofbreath": Expression(  # breathless effort
+        "AU38 nostril dilate, AU1 inner brow raise, AU43 eyes half shut, AU34 cheek puff (AU25/26 left to the speech)",
+        {"noseSneer*": 0.35, "browInnerUp": 0.3, "eyeBlink*": 0.2, "cheekPuff": 0.2},  # fmt: skip
         ("noseSneer*", "browInnerUp", "eyeBlink*", "cheekPuff"),
     ),  # fmt: skip
     "pain": Expression(  # Prkachin and Solomon's pain expression
