@@ -108,7 +108,10 @@ def emotion_lines(card, run: dict) -> list[str]:
         " weights that input adds (`--emotion-only`; every other weight is the model above, so without an emotion this"
         f" model answers as it did). {run.get('emotion_share', 0):.0%} of the clips got a sampled emotion track and its"
         f" FACS expression on their targets (`--emotion-share`); learning rate {run.get('lr')}; best validation loss"
-        f" (emotions included) {fmt(run.get('best_val_loss'), 6)} at epoch {run.get('best_epoch')}.",
+        f" (emotions included) {fmt(run.get('best_val_loss'), 6)} at epoch {run.get('best_epoch')}. The held-out,"
+        " real-speech and real-face numbers below were measured on the model it started from"
+        f" (`{Path(str(run.get('init_from'))).name}`), without emotion, which this model answers the same as; what the"
+        " emotions do is measured in docs/emotion.md.",
     ]
 
 

@@ -288,7 +288,7 @@ def test_training_refuses_emotions_on_targets_without_arkit_channels(tmp_path):
     shutil.copy(SPEECH / r["file"], root / r["file"])
     n = round(sf.info(str(SPEECH / r["file"])).duration * 25)
     np.save(root / "t.npy", np.zeros((n, 3), np.float32))
-    (root / "manifest.jsonl").write_text(json.dumps({"id": "c", "audio": r["file"], "target": "t.npy",
+    (root / "manifest.jsonl").write_text(json.dumps({"id": "c", "audio": r["file"], "target": "t.npy", "subject": "a",
                                                      "split": "train", "fps": 25}) + "\n")  # fmt: skip
     (root / "dataset.json").write_text(
         json.dumps({"output_space": "weights", "fps": 25, "basis_names": ["a", "b", "c"]})
