@@ -376,3 +376,40 @@ def test_auto_mode_gives_one_time_code_per_phrase_of_real_speech():
         silent = infer_emotion(audio, [], [], None)  # no words, no mel: one phrase, voice cues only
         assert len(silent.times) == 1
     assert isinstance(emotion_vector("fear"), np.ndarray) and EmotionTrack.neutral().is_neutral
+
+
+def test_the_served_model_shows_every_emotion_asked_for_on_real_speech(pipeline):
+    """The issue's signature test on a shared clip: each of the ten at 1.0 lifts its signature channels at least 3×
+    over neutral, the nearest expression of the table recovers it, and bilabials stay shut."""
+    from dataclasses import replace
+
+    from speechmesh.audio import loudness_envelope
+    from speechmesh.lipsync_metrics import clip_metrics
+    from speechmesh.pipeline import AnimateRequest
+    from speechmesh.teacher.expressions import signature_channels
+
+    row = speech_rows()[0]
+    prepared = pipeline.prepare(AnimateRequest((SPEECH / row["file"]).read_bytes(), text=row["transcript"]))
+    assert pipeline.predictor.n_emotions == N_EMOTIONS, "the bundled model takes the emotion as an input"
+
+    def animate(emotion: str):
+        request = replace(prepared.request, emotion=emotion)
+        p = replace(prepared, request=request,
+                    emotion=pipeline.emotion_of(request, prepared.audio, prepared.features, pipeline.fps))  # fmt: skip
+        return pipeline.finish(p, pipeline.infer([p])[0])
+
+    neutral = animate("neutral")
+    names = neutral.weight_names
+    table = expression_matrix(names)
+    unit = table / np.linalg.norm(table, axis=1, keepdims=True)
+    f = prepared.features
+    loud = loudness_envelope(prepared.audio, pipeline.fps)
+    base = clip_metrics(neutral.weights, pipeline.template, f.words, f.phones, loud, pipeline.fps, names)
+    for e in EMOTIONS:
+        out = animate(e)
+        assert out.metadata["emotion"]["applied_by"] == "network"
+        sig = signature_channels(e, names)
+        assert out.weights[:, sig].mean() >= 3 * neutral.weights[:, sig].mean(), e
+        assert EMOTIONS[int(np.argmax(unit @ (out.weights.mean(0) - neutral.weights.mean(0))))] == e
+        got = clip_metrics(out.weights, pipeline.template, f.words, f.phones, loud, pipeline.fps, names)
+        assert got["bilabial_closure"] == base["bilabial_closure"], e
