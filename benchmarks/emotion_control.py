@@ -122,6 +122,14 @@ def cost(pipe, repeats: int) -> dict:
             "extra_with_auto": round(med["auto"] / med["neutral"] - 1, 4)}  # fmt: skip
 
 
+def expression_table() -> dict:
+    """The FACS table the numbers came from (docs/emotion.md prints it; its numbers are these)."""
+    from speechmesh.teacher.expressions import EXPRESSIONS
+
+    return {e: {"action_units": x.action_units, "channels": dict(x.channels), "signature": list(x.signature)}
+            for e, x in EXPRESSIONS.items()}  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", type=Path, help="model directory (default: the bundled model)")
@@ -145,7 +153,7 @@ def main() -> None:
         }
     results = {"model": card.id, "model_has_emotion_input": card.config.n_emotions > 0, "clips": len(clips()),
                "machine": machine(), "targets": TARGETS, "summary": summary, "per_emotion": backends,
-               "cost": spent}  # fmt: skip
+               "cost": spent, "expressions": expression_table()}  # fmt: skip
     applied = "its own emotion input" if card.config.n_emotions else "the rig's expressions on its output"
     lines = [
         f"## {TITLE}",

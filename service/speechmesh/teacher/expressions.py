@@ -88,7 +88,7 @@ EXPRESSIONS: dict[str, Expression] = {
         ("cheekSquint*", "mouthSmile*"),
     ),
     "outofbreath": Expression(  # breathless effort
-        "AU38 nostril dilate, AU1 inner brow raise, AU43 eyes half shut, AU34 cheek puff (AU25/26 left to the speech)",
+        "AU38 nostril dilate, AU1 inner brow raise, AU43 eyes half shut, AU34 cheek puff (AU25, AU26 left to the speech)",
         {"noseSneer*": 0.35, "browInnerUp": 0.3, "eyeBlink*": 0.2, "cheekPuff": 0.2},  # fmt: skip
         ("noseSneer*", "browInnerUp", "eyeBlink*", "cheekPuff"),
     ),  # fmt: skip
