@@ -65,6 +65,7 @@ class AudioEncoder(nn.Module):
         )
         self.slope = cfg.leaky_slope
         self.fc = nn.Linear(cfg.conv_channels + cfg.n_styles + cfg.n_emotions, cfg.audio_dim)
+        self.n_emotions = cfg.n_emotions
 
     def forward(self, mel: torch.Tensor, style: torch.Tensor, mask: torch.Tensor,
                 emotion: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
@@ -76,6 +77,8 @@ class AudioEncoder(nn.Module):
             h = (h + F.leaky_relu(conv(h), self.slope)) * mc  # B × C × T
         h = h.transpose(1, 2)  # B × T × C
         style_frames = style.unsqueeze(1).expand(-1, h.shape[1], -1)  # B × T × S
+        if emotion is None and self.n_emotions:  # neutral
+            emotion = h.new_zeros(*h.shape[:2], self.n_emotions)
         per_frame = [h, style_frames] if emotion is None else [h, style_frames, emotion]  # emotion: B × T × E
         return self.fc(torch.cat(per_frame, dim=-1)) * m  # B × T × (C+S+E) → B × T × A
 
