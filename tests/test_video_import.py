@@ -170,6 +170,20 @@ class FaceTrackerFixture:
         return cls._cache[path]
 
 
+def test_the_trackers_array_read_matches_mediapipes_public_result():
+    """The tracker reads MediaPipe's C result straight into arrays (for speed); it must give exactly what the
+    public result objects give, lost frames included, and be the path taken with the installed mediapipe."""
+    frames, _, _ = read_video(grid_clip(CLIPS[1]))
+    frames = [(t, np.zeros_like(f) if 30 <= i < 36 else f) for i, (t, f) in enumerate(frames[:50])]
+    with FaceTracker(resolve_model()) as fast, FaceTracker(resolve_model(), public_result=True) as public:
+        assert fast._raw is not None and public._raw is None
+        got, want = fast.track(frames, 25.0), public.track(frames, 25.0)
+    assert list(got.valid) == list(want.valid) and not got.valid[30:36].any() and got.valid.sum() >= 40
+    assert got.blendshape_names == want.blendshape_names and len(got.blendshape_names) == 52
+    for name in ("times", "landmarks", "blendshapes", "pose"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+
+
 def test_the_tracker_model_is_checked(tmp_path):
     bundled = resolve_model()
     assert sha256_of(bundled) == BUNDLED_MODEL_SHA256
