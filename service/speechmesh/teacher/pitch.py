@@ -23,7 +23,6 @@ one least-significant bit) are exact ties, settled by rounding either way.
 from __future__ import annotations
 
 import numpy as np
-import scipy.fft as sfft
 
 # Frames per FFT batch: bounds the working memory for long clips (1024 frames of 1024 samples: ~50 MB in all).
 BATCH_FRAMES = 1024
@@ -58,12 +57,29 @@ def yin(
     return out
 
 
+def fast_length(n: int) -> int:
+    """The smallest 2^a·3^b·5^c ≥ n: an FFT size pocketfft runs fast (numpy's FFT, so that pitch needs no scipy,
+    whose import is a third of a second on the request path of auto emotion)."""
+    best = 1 << max(0, (n - 1).bit_length())
+    p5 = 1
+    while p5 < best:
+        p35 = p5
+        while p35 < best:
+            size = p35
+            while size < n:
+                size *= 2
+            best = min(best, size)
+            p35 *= 3
+        p5 *= 5
+    return best
+
+
 def difference(frames: np.ndarray, max_lag: int) -> np.ndarray:
     """d(τ) for τ = 0..max_lag of each frame (rows): Σ_n (x[n] − x[n+τ])², x zero past the frame's end."""
     n = frames.shape[-1]
-    size = sfft.next_fast_len(n + max_lag, real=True)  # long enough that no lag up to max_lag wraps around
-    spectrum = sfft.rfft(frames, size, axis=-1)
-    acf = sfft.irfft(spectrum.real**2 + spectrum.imag**2, size, axis=-1)[..., : max_lag + 1]
+    size = fast_length(n + max_lag)  # long enough that no lag up to max_lag wraps around
+    spectrum = np.fft.rfft(frames, size, axis=-1)
+    acf = np.fft.irfft(spectrum.real**2 + spectrum.imag**2, size, axis=-1)[..., : max_lag + 1].astype(frames.dtype)
     # e(τ): energy of x[τ:], the part of the frame that its shifted copy still overlaps.
     tail = np.cumsum((frames**2)[..., ::-1], axis=-1)[..., ::-1][..., : max_lag + 1]
     return acf[..., :1] + tail - 2 * acf

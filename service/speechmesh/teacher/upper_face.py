@@ -24,7 +24,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
 
 from ..audio import Audio
 from ..words import Phone, Word
@@ -254,6 +253,8 @@ def affect_tracks(
     audio: Audio, words: Sequence[Word], phones: Sequence[Phone], times: np.ndarray, level_db: np.ndarray, fps: float
 ) -> Affect:
     """Per-frame affect tracks from the words' valence and the audio's prosody."""
+    from scipy.ndimage import gaussian_filter1d  # here: auto emotion reads this module's lexicon without scipy.ndimage
+
     n = len(times)
     valence = word_valences(words) if words else np.zeros(0)
     pos_envs, neg_envs = [], []
