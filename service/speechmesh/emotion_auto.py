@@ -31,8 +31,8 @@ from .words import Phone, Word
 
 # Read-speech norms of the four cues (median, robust spread), from benchmarks/emotion_calibration.py.
 VOICE_NORMS: dict[str, tuple[float, float]] = {
-    "pitch_range": (7.5, 3.0),  # semitones
-    "loudness_range": (20.7, 3.7),  # dB
+    "pitch_range": (7.5, 3.1),  # semitones
+    "loudness_range": (20.6, 3.9),  # dB
     "effort": (-17.6, 5.3),  # dB of the voiced spectrum above 1 kHz against below
     "rate": (4.5, 0.83),  # vowels per second
 }
