@@ -411,9 +411,14 @@ def _mel_to_hz(mel: np.ndarray) -> np.ndarray:
     return np.where(mel >= 15.0, 1000.0 * np.exp(log_step * (mel - 15.0)), mel * (200.0 / 3.0))
 
 
+def _mel_edges(n_mels: int) -> np.ndarray:
+    """The n_mels + 2 band edges in Hz of ``mel_basis``: evenly spaced on Slaney's mel scale, 0 Hz to Nyquist."""
+    return _mel_to_hz(np.linspace(_hz_to_mel(0.0), _hz_to_mel(SAMPLE_RATE / 2), n_mels + 2))
+
+
 def mel_centres(n_mels: int = N_MELS) -> np.ndarray:
     """Centre frequency in Hz of each band of ``mel_basis(n_mels)``."""
-    return _mel_to_hz(np.linspace(_hz_to_mel(0.0), _hz_to_mel(SAMPLE_RATE / 2), n_mels + 2))[1:-1]
+    return _mel_edges(n_mels)[1:-1]
 
 
 @lru_cache(maxsize=8)
@@ -424,7 +429,7 @@ def mel_basis(n_mels: int) -> np.ndarray:
     2 / its width in Hz), over the FFT bins' frequencies. The weights are rounded to float32, as the filterbank
     the models were trained with was (librosa's default dtype).
     """
-    edges = _mel_to_hz(np.linspace(_hz_to_mel(0.0), _hz_to_mel(SAMPLE_RATE / 2), n_mels + 2))
+    edges = _mel_edges(n_mels)
     freqs = np.arange(N_FFT // 2 + 1) * (SAMPLE_RATE / N_FFT)
     lo, centre, hi = edges[:-2, None], edges[1:-1, None], edges[2:, None]
     rising = (freqs[None, :] - lo) / (centre - lo)

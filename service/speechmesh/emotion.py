@@ -75,9 +75,6 @@ class EmotionTrack:
         centres = offset_s + (np.arange(n_frames) + 0.5) / fps
         return (self.at(centres) * strength).astype(np.float32)
 
-    def scaled(self, strength: float) -> EmotionTrack:
-        return EmotionTrack(self.times, self.values * strength)
-
     def to_json(self, digits: int = 3) -> list[dict[str, Any]]:
         """The time-coded form a caller can send back (zero weights left out; ``{}`` is neutral)."""
         return [

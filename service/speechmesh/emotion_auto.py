@@ -27,6 +27,9 @@ import numpy as np
 
 from .audio import TARGET_RMS, Audio, loudness_envelope, mel_centres
 from .emotion import EMOTIONS, N_EMOTIONS, EmotionTrack
+from .teacher.pitch import yin
+from .teacher.upper_face import F0_MAX, F0_MIN, MAX_SEMITONES, PHRASE_PAUSE_S, word_valences
+from .teacher.visemes import VOICED, normalise_phone
 from .words import Phone, Word
 
 # Read-speech norms of the four cues (median, robust spread), from benchmarks/emotion_calibration.py.
@@ -42,7 +45,6 @@ DEAD_ZONE = 0.15  # |arousal| and |valence| below this leave a phrase neutral
 MAX_WEIGHT = 0.8  # the most auto mode gives any emotion
 CALM_SHARE = 0.6  # low arousal reads as sadness at this share of its strength (calm is not grief)
 EFFORT_SPLIT_HZ = 1000.0
-PHRASE_PAUSE_S = 0.25
 FPS = 50.0  # cue frames per second (20 ms: pitch and loudness ranges need no finer)
 
 
@@ -77,8 +79,6 @@ def phrase_valences(words: Sequence[Word], spans: Sequence[tuple[float, float]])
     """Mean word valence (−1..1, VADER) of each phrase; 0 without words."""
     if not words:
         return np.zeros(len(spans))
-    from .teacher.upper_face import word_valences
-
     valence = word_valences(words)
     mids = np.array([(w.start + w.end) / 2 for w in words])
     out = np.zeros(len(spans))
@@ -96,7 +96,11 @@ def voice_cues(audio: Audio, phones: Sequence[Phone], spans: Sequence[tuple[floa
     times = (np.arange(n) + 0.5) / FPS
     level = 20.0 * np.log10(np.maximum(loudness_envelope(audio, FPS, window_s=0.04), 1e-7) / TARGET_RMS)
     pitch = semitones(audio, phones, times, level)
-    effort = _effort(mel) if mel is not None else None
+    if mel is not None:
+        power = 10.0 ** (mel.astype(np.float64) / 10.0)  # the mel is in dB
+        effort = _effort(power)
+        effort_mid = (np.arange(len(effort)) + 0.5) / mel_fps
+        effort = np.where(_loud_frames(power), effort, np.nan)
     vowels = np.array([(p.start + p.end) / 2 for p in phones if p.phone[:1] in "AEIOU"])
     out = []
     for a, b in spans:
@@ -109,11 +113,9 @@ def voice_cues(audio: Audio, phones: Sequence[Phone], spans: Sequence[tuple[floa
             "effort": np.nan,
             "rate": float(((vowels >= a) & (vowels < b)).sum() / (b - a)) if vowels.size and b - a > 0.3 else np.nan,
         }
-        if effort is not None:
-            frames = np.arange(len(effort))
-            mid = (frames + 0.5) / mel_fps
-            loud = _loud_frames(mel)
-            sel = effort[(mid >= a) & (mid < b) & loud]
+        if mel is not None:
+            sel = effort[(effort_mid >= a) & (effort_mid < b)]
+            sel = sel[np.isfinite(sel)]
             cues["effort"] = float(np.median(sel)) if sel.size >= 3 else np.nan
         out.append(cues)
     return out
@@ -124,10 +126,6 @@ def semitones(audio: Audio, phones: Sequence[Phone], times: np.ndarray, level_db
 
     The teacher's YIN and its settings (``upper_face``), one pitch frame per cue frame (so no pooling): voiced
     where loud and, given phones, inside a voiced phone."""
-    from .teacher.pitch import yin
-    from .teacher.upper_face import F0_MAX, F0_MIN, MAX_SEMITONES
-    from .teacher.visemes import VOICED, normalise_phone
-
     sr = int(audio.sample_rate)
     frame_length = 1 << int(np.ceil(np.log2(2.5 * sr / F0_MIN)))
     out = np.full(len(times), np.nan)
@@ -196,16 +194,15 @@ def _spread(x: np.ndarray) -> float:
     return float(hi - lo)
 
 
-def _effort(mel: np.ndarray) -> np.ndarray:
-    """Per frame: mean power above EFFORT_SPLIT_HZ against below, in dB (the mel is in dB)."""
-    centres = mel_centres(mel.shape[1])
+def _effort(power: np.ndarray) -> np.ndarray:
+    """Per frame of mel power (T × M): mean power above EFFORT_SPLIT_HZ against below, in dB."""
+    centres = mel_centres(power.shape[1])
     high = centres >= EFFORT_SPLIT_HZ
     low = (centres >= 100.0) & ~high
-    power = 10.0 ** (mel.astype(np.float64) / 10.0)
     return 10.0 * np.log10(power[:, high].mean(axis=1) + 1e-10) - 10.0 * np.log10(power[:, low].mean(axis=1) + 1e-10)
 
 
-def _loud_frames(mel: np.ndarray) -> np.ndarray:
-    """Frames within 20 dB of the clip's loudest tenth (speech, not the pauses between)."""
-    energy = 10.0 * np.log10((10.0 ** (mel.astype(np.float64) / 10.0)).sum(axis=1) + 1e-10)
+def _loud_frames(power: np.ndarray) -> np.ndarray:
+    """Frames of mel power within 20 dB of the clip's loudest tenth (speech, not the pauses between)."""
+    energy = 10.0 * np.log10(power.sum(axis=1) + 1e-10)
     return energy > np.percentile(energy, 90) - 20.0

@@ -224,7 +224,8 @@ class Pipeline:
             from .face.arkit import ARKIT_BLENDSHAPES
 
             model_id, fps, space, names = "procedural", self.fps, "weights", list(ARKIT_BLENDSHAPES)
-        rig_emotion = request.backend == "model" and self.predictor.n_emotions == 0
+        drawn_by = self.emotion_drawn_by(request.backend)
+        rig_emotion = request.backend == "model" and drawn_by == "rig"
         frames = self.finish_frames(output, backend=request.backend, space=space, names=names, phones=features.phones,
                                     duration=prepared.audio.duration, fps=fps, blinks=request.blinks,
                                     seed=request.seed, emotion=_frames(prepared) if rig_emotion else None)  # fmt: skip
@@ -241,8 +242,9 @@ class Pipeline:
             "bilabials_closed": frames.bilabials_closed,
         }
         if prepared.emotion is not None:
-            applied = self._emotion_applied_by(request.backend, space, prepared.emotion)
-            metadata["emotion"] = prepared.emotion.metadata(applied)
+            emotion = prepared.emotion
+            metadata["emotion"] = emotion.metadata(None if emotion.track.is_neutral or emotion.strength == 0
+                                                   else drawn_by)  # fmt: skip
         return Animation(
             fps=fps,
             duration=prepared.audio.duration,
@@ -308,16 +310,15 @@ class Pipeline:
             source = "neutral"
         return Emotion(track, source, strength, track.frames(features.n_frames, fps, strength))
 
-    def _emotion_applied_by(self, backend: str, space: str, emotion: Emotion) -> str | None:
-        """Who drew the emotion: the network (its emotion input), the rig (its expressions on the output), or
-        nobody (neutral, or a vertex-space model, which has no ARKit channels to put an expression on)."""
-        if emotion.track.is_neutral or emotion.strength == 0:
-            return None
+    def emotion_drawn_by(self, backend: str) -> str | None:
+        """Who draws an emotion on a backend's output, offline and streamed: the network (its emotion input), the
+        rig (its expressions on the output: the procedural backend, or a model without that input), or nobody (a
+        vertex-space model has no ARKit channels to put an expression on)."""
         if backend == "procedural":
             return "rig"
         if self.predictor.n_emotions > 0:
             return "network"
-        return "rig" if space == "weights" else None
+        return "rig" if self.predictor.card.output_space == "weights" else None
 
     @staticmethod
     def _words(words: str | Sequence | None, duration: float) -> list[Word] | None:

@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from .audio import decode_audio
 from .datasets import Dataset, Example, load_datasets, load_target
-from .emotion import N_EMOTIONS
+from .emotion import N_EMOTIONS, EmotionTrack
 from .errors import DatasetError
 from .features import ClipFeatures, cache_key, extract_features, load_features, save_features
 from .inference import BatchInputs, collate
@@ -160,7 +160,6 @@ def to_tensors(batch: BatchInputs) -> tuple[torch.Tensor, ...]:
 def sample_emotion_frames(n_frames: int, fps: float, rng: np.random.Generator) -> np.ndarray:
     """A random emotion input for one training clip (n_frames × 10), covering what callers send: half the clips
     one emotion held throughout, a quarter a mix of two, a quarter a time-coded change between two or three."""
-    from .emotion import N_EMOTIONS, EmotionTrack
 
     def mix(k: int) -> np.ndarray:
         vec = np.zeros(N_EMOTIONS)
@@ -328,12 +327,11 @@ def evaluate_loss(model: JointAudioTextModel, items: Sequence[tuple[Prepared, np
     rng = np.random.default_rng([emotion[2], 0]) if emotion else None
     with torch.inference_mode():
         for prepared, style in items:
+            frames_in = None
             if emotion:
                 names, share, _, fps = emotion
                 (frames_in,), (prepared,) = emotion_batch([prepared], names, share, rng, fps)
-                batch = collate([(prepared.features, style, frames_in)])
-            else:
-                batch = collate([(prepared.features, style)])
+            batch = collate([(prepared.features, style, frames_in)])
             pred = model(*to_tensors(batch))
             known = int(np.isfinite(prepared.target).all(axis=1).sum())
             loss = masked_mse(pred, padded_targets([prepared]), torch.from_numpy(batch.lengths))
@@ -453,13 +451,12 @@ def train(
         for start in bar:
             idx = order[start : start + settings.batch_size]
             items = [train_items[i] for i in idx]
+            emotions = [None] * len(items)
             if cfg.n_emotions:
                 emotions, prepared = emotion_batch([p for p, _ in items], dataset.basis_names,
                                                    settings.emotion_share, emotion_rng, settings.fps)  # fmt: skip
                 items = [(p, s) for p, (_, s) in zip(prepared, items, strict=True)]
-                batch = collate([(p.features, s, e) for (p, s), e in zip(items, emotions, strict=True)])
-            else:
-                batch = collate([(p.features, s) for p, s in items])
+            batch = collate([(p.features, s, e) for (p, s), e in zip(items, emotions, strict=True)])
             batch.text_present = batch.text_present * (~drop[idx]).astype(np.float32)
             pred = model(*to_tensors(batch))
             target = padded_targets([p for p, _ in items])

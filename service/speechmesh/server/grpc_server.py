@@ -527,7 +527,7 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
             frame_count=state.emitted, audio_seconds=state.mel.duration, processing_seconds=clock["compute"],
             first_frame_latency=first_frame_latency or 0.0, windows=state.windows, words=_words_pb(words),
             notes=[n for n in notes if n], bilabials_closed=st.bilabials_closed,
-            emotion=emotion_pb(st.emotion.info(self._emotion_applied_by(st), state.mel.duration))))  # fmt: skip
+            emotion=emotion_pb(st.emotion.info(self.pipeline.emotion_drawn_by(state.backend), state.mel.duration))))  # fmt: skip
 
     async def _read(self, messages, st: _Stream, progress: asyncio.Event, clock: dict) -> None:
         """Feed the stream's audio and words into its state as they arrive (in the event loop: cheap per chunk)."""
@@ -602,14 +602,6 @@ class AnimatorServicer(pb2_grpc.AnimatorServicer):
         sent = max(state.emitted, st.computing_to) / fps
         st.emotion.read(vector, duration, sent)
         clock["compute"] += time.perf_counter() - t0
-
-    def _emotion_applied_by(self, st: _Stream) -> str | None:
-        """Who draws a stream's emotion (as ``Pipeline._emotion_applied_by``)."""
-        if st.state.backend == "procedural":
-            return "rig"
-        if self.pipeline.predictor.n_emotions > 0:
-            return "network"
-        return "rig" if self.pipeline.predictor.card.output_space == "weights" else None
 
     async def _run_window(self, st: _Stream, window: Window) -> np.ndarray:
         """The window's final frames (T × D rows), finished by the same step as offline requests
