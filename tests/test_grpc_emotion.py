@@ -125,6 +125,23 @@ def test_the_reported_track_ends_within_the_audio():
     np.testing.assert_allclose(cut.at(np.arange(0, 2.78, 0.04)), emotion.track.at(np.arange(0, 2.78, 0.04)))
 
 
+def test_auto_reads_the_voice_every_two_seconds_of_audio_and_from_the_first_unsent_frame():
+    from speechmesh.stream_emotion import AUTO_EVERY_S
+
+    emotion = StreamEmotion.from_config(None, None, FPS)
+    assert emotion.auto and emotion.source == "auto"
+    assert not emotion.read_due(AUTO_EVERY_S - 0.01, ended=False)  # nothing read before 2 s of audio arrived
+    assert emotion.read_due(AUTO_EVERY_S, ended=False)
+    joy = np.zeros(len(EMOTIONS))
+    joy[EMOTIONS.index("joy")] = 0.5
+    emotion.read(joy, duration=AUTO_EVERY_S, sent_s=1.2)
+    np.testing.assert_allclose(emotion.track.at(np.array([1.1]))[0], 0.0)  # frames already sent keep theirs
+    assert emotion.track.times[1] == 1.2
+    assert not emotion.read_due(2 * AUTO_EVERY_S - 0.01, ended=False) and emotion.read_due(2 * AUTO_EVERY_S, False)
+    assert not emotion.read_due(9.0, ended=True)  # not after the end
+    assert not StreamEmotion.from_config("joy", None, FPS).read_due(9.0, ended=False)  # not when one was asked for
+
+
 # --- StreamAnimate ------------------------------------------------------------------------------------------------
 
 
@@ -201,7 +218,9 @@ def test_auto_in_a_stream_reads_the_voice_as_it_goes(stub):
     assert status.emotion.source == "auto"
     keys = track(status.emotion)
     assert keys[0] == {"time": 0.0, "emotion": {}} and any(k["emotion"] for k in keys[1:])  # neutral, then reads
-    assert all(k["time"] >= 1.0 for k in keys[1:])  # nothing was read before the first 2 s of audio arrived
+    # When a read lands depends on how far the server had got (the test sends audio faster than real time), so
+    # the 2 s rule is tested on StreamEmotion itself (above); here the reads lie in order inside the audio.
+    assert all(0.0 < a["time"] < b["time"] <= MEDIUM[2] for a, b in zip(keys[1:], keys[2:], strict=False))
     offline, _ = animate(stub, clip=MEDIUM, emotion=json.dumps(keys))
     close_to(got, offline)
 
