@@ -251,6 +251,8 @@ def test_training_only_keys_live_in_the_training_settings_and_old_files_still_re
     for bad in (1.0, -0.1, "0.3"):
         with pytest.raises(ValueError, match="text_dropout must be a probability in"):
             TrainSettings(text_dropout=bad)
+    with pytest.raises(ValueError, match="give lip_gap_weight above 0 too"):
+        TrainSettings(contact_weight=2.0)  # it would pull on an opening nothing measures
 
 
 @pytest.mark.parametrize(("variant", "fusion"), [

@@ -129,6 +129,14 @@ def test_the_console_script_reports_bad_datasets_without_a_traceback(tmp_path):
     assert "nowhere" in proc.stderr
 
 
+def test_settings_at_odds_are_refused_with_what_to_add(weights_manifest, tmp_path, capsys):
+    args = ["train", "--dataset", f"manifest:{weights_manifest}", "--out", str(tmp_path / "m"), "--epochs", "1"]
+    assert main([*args, "--contact-weight", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "training settings" in err and "--lip-gap-weight" in err
+    assert not (tmp_path / "m").exists()  # refused before any work
+
+
 def test_evaluate_reports_weight_errors_by_face_region(weights_manifest, tmp_path, capsys):
     out = tmp_path / "model"
     common = ["--dataset", f"manifest:{weights_manifest}", "--cache", str(tmp_path / "cache")]

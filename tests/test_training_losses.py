@@ -109,3 +109,43 @@ def test_closure_weights_weigh_the_frames_of_bilabials():
     assert torch.isclose(
         lip_gap_loss(pred, target, lengths, direction, w), 11 * lip_gap_loss(pred, target, lengths, direction)
     )
+
+
+def test_contact_frames_are_bilabial_frames_where_the_target_lips_are_shut():
+    from types import SimpleNamespace
+
+    from speechmesh.training import contact_frames
+    from speechmesh.words import Phone
+
+    direction = torch.tensor([1.0] + [0.0] * 51)  # the opening is channel 0
+    target = np.zeros((8, 52))
+    target[:, 0] = [0.5, 0.4, 0.0, 0.3, 0.5, 0.05, 0.5, float("nan")]  # median opening 0.4: shut at ≤ 0.08
+    target[7] = np.nan  # a lost face
+    phones = [Phone("AH", 0.0, 0.08), Phone("B", 0.08, 0.16), Phone("M", 0.20, 0.24), Phone("P", 0.28, 0.32)]
+    item = SimpleNamespace(target=target, features=SimpleNamespace(phones=phones))
+    contact = contact_frames(item, 25.0, direction)
+    # frame 2: B, shut; frame 3: B but open in the target (the speaker did not shut there); frame 5: M, nearly
+    # shut (0.05 ≤ 0.08); frame 7: P, but its face was lost
+    assert contact.tolist() == [0, 0, 1, 0, 0, 1, 0, 0]
+
+
+def test_contact_loss_pulls_at_open_contact_frames_only_and_linearly():
+    from speechmesh.training import contact_loss, padded_rows
+
+    direction = torch.tensor([1.0, 0.0])
+    target = torch.zeros(1, 4, 2)
+    lengths = torch.tensor([4])
+    contact = padded_rows([np.array([0, 1, 1, 0], np.float32)])
+    pred = torch.zeros(1, 4, 2)
+    assert contact_loss(pred, target, lengths, direction, contact) == 0
+    pred[0, 0, 0] = 0.5  # open, but not at a contact frame
+    pred[0, 1, 0] = -0.3  # "more than shut" counts as shut (the opening is floored)
+    assert contact_loss(pred, target, lengths, direction, contact) == 0
+    pred[0, 2, 0] = 0.02
+    small = contact_loss(pred, target, lengths, direction, contact)
+    pred[0, 2, 0] = 0.04
+    twice = contact_loss(pred, target, lengths, direction, contact)
+    assert torch.isclose(small, torch.tensor(0.02 / 4)) and torch.isclose(twice, 2 * small)  # L1: no fading near 0
+    pred.requires_grad_()
+    contact_loss(pred, target, lengths, direction, contact).backward()
+    assert pred.grad[0, 2, 0] > 0 and pred.grad[0, 0].abs().sum() == 0

@@ -114,8 +114,9 @@ def test_train_and_evaluate_read_the_imported_manifest(batch, tmp_path):
     out, _, _ = batch
     model = tmp_path / "model"
     run_cli("train", "--dataset", f"manifest:{out}", "--out", str(model), "--epochs", "1", "--val-split", "test",
-            "--phone-features")  # fmt: skip
+            "--phone-features", "--lip-gap-weight", "0.5", "--closure-weight", "10", "--contact-weight", "2")  # fmt: skip
     card = json.loads((model / "model.json").read_text())
+    assert card["training"]["contact_weight"] == 2 and card["training"]["lip_gap_weight"] == 0.5  # the default's recipe
     assert card["styles"] == ["s1"] and card["config"]["phone_dim"] == 39 and card["config"]["text_dim"] == 384 + 39
     proc = run_cli("evaluate", "--model", str(model), "--dataset", f"manifest:{out}", "--split", "test")
     report = summary_of(proc)

@@ -9,7 +9,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from .errors import SpeechmeshError
+from .errors import SpeechmeshError, TrainSettingsError
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -20,12 +20,16 @@ def cmd_train(args: argparse.Namespace) -> int:
                  "model_id": args.model_id, "val_split": args.val_split, "threads": args.threads,
                  "lip_gap_weight": args.lip_gap_weight, "init_from": args.init_from,
                  "phone_features": True if args.phone_features else None,
-                 "closure_weight": args.closure_weight, "emotion_share": args.emotion_share,
+                 "closure_weight": args.closure_weight, "contact_weight": args.contact_weight,
+                 "emotion_share": args.emotion_share,
                  "emotion_only": True if args.emotion_only else None}  # fmt: skip
-    if args.config:
-        settings = TrainSettings.from_file(args.config, **overrides)
-    else:
-        settings = TrainSettings(**{k: v for k, v in overrides.items() if v is not None})
+    try:
+        if args.config:
+            settings = TrainSettings.from_file(args.config, **overrides)
+        else:
+            settings = TrainSettings(**{k: v for k, v in overrides.items() if v is not None})
+    except ValueError as exc:  # a setting out of range: say which, without a traceback
+        raise TrainSettingsError(f"training settings: {exc}") from exc
     if args.modalities or args.fusion:
         settings.model = {**settings.model, **({"modalities": args.modalities} if args.modalities else {}),
                           **({"fusion": args.fusion} if args.fusion else {})}  # fmt: skip
@@ -205,6 +209,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--closure-weight",
         type=float,
         help="extra weight of the lip-gap loss on P/B/M frames (a frame counts 1 + W times; default 0)",
+    )
+    p.add_argument(
+        "--contact-weight",
+        type=float,
+        help="weight of an L1 pull to shut lips at P/B/M frames where the target's are shut (default 0)",
     )
     p.add_argument(
         "--emotion-share",

@@ -71,6 +71,12 @@ class DatasetError(SpeechmeshError):
     kind = "bad-dataset"
 
 
+class TrainSettingsError(SpeechmeshError):
+    """Training settings (flags or a settings file) out of range or at odds with each other."""
+
+    kind = "bad-training-settings"
+
+
 class TemplateError(SpeechmeshError):
     """A face template or avatar file cannot be read or is inconsistent."""
 

@@ -63,6 +63,11 @@ class TrainSettings:
     # Extra weight of the lip-gap loss on the frames of P, B and M: a frame a bilabial covers counts
     # 1 + closure_weight times (by the share it covers), because those 2–3 frames are where lips must meet.
     closure_weight: float = 0.0
+    # Weight of an L1 penalty on the predicted lip opening at the frames where a P, B or M phone covers the frame
+    # and the target's lips are shut (``contact_frames``). The lip-gap MSE's pull fades as a nearly-shut mouth
+    # nears the target, which leaves the network's lips a little apart at many bilabials; L1 pulls as hard all the
+    # way to contact. Needs ``lip_gap_weight`` above 0 (it uses the same lip-opening direction).
+    contact_weight: float = 0.0
     # Start from this model directory's weights (warm start): layers of the same shape are copied, new
     # text-input columns start at zero, and a new style starts as the mean of the old ones.
     init_from: str | None = None
@@ -85,6 +90,9 @@ class TrainSettings:
         share = self.emotion_share
         if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0 <= share <= 1:
             raise ValueError(f"emotion_share must be a probability in [0, 1], got {share!r}.")
+        if self.contact_weight and not self.lip_gap_weight:
+            raise ValueError("contact_weight pulls on the lip opening the lip-gap loss measures: give lip_gap_weight "
+                             "above 0 too (--lip-gap-weight).")  # fmt: skip
 
     @classmethod
     def from_file(cls, path: str | Path, **overrides: object) -> TrainSettings:
@@ -254,12 +262,41 @@ def bilabial_shares(item: Prepared, fps: float) -> np.ndarray:
     return phone_frame_features(item.features.phones, item.target.shape[0], fps)[:, columns].sum(axis=1)
 
 
+def contact_frames(item: Prepared, fps: float, direction: torch.Tensor) -> np.ndarray:
+    """(T,) float 0/1: frames a P, B or M phone covers where the target's lips are shut, by the measure the
+    lip-sync metrics use (opening at most ``CLOSED_SHARE`` of the clip's median opening). Lost-face frames
+    (NaN targets) are never contact frames."""
+    from .lipsync_metrics import CLOSED_SHARE
+
+    target = np.asarray(item.target, dtype=np.float64)
+    valid = np.isfinite(target).all(axis=1)
+    gap = np.maximum(np.nan_to_num(target) @ direction.double().numpy(), 0.0)
+    if not valid.any():
+        return np.zeros(len(target), np.float32)
+    threshold = CLOSED_SHARE * float(np.median(gap[valid]))
+    return ((bilabial_shares(item, fps) > 0) & valid & (gap <= threshold)).astype(np.float32)
+
+
+def contact_loss(
+    pred: torch.Tensor, target: torch.Tensor, lengths: torch.Tensor, direction: torch.Tensor, contact: torch.Tensor
+) -> torch.Tensor:
+    """The predicted (floored) lip opening at contact frames (``contact``: B × T, 0/1), summed and divided by the
+    valid frames as ``lip_gap_loss`` is, so the two weights compare."""
+    mask, _ = frame_mask(target, lengths)
+    return (torch.relu(pred @ direction) * contact * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+def padded_rows(rows: Sequence[np.ndarray]) -> torch.Tensor:
+    """B × T_max, zero-padded: per-frame values of the clips of a batch."""
+    out = np.zeros((len(rows), max(len(r) for r in rows)), np.float32)
+    for i, r in enumerate(rows):
+        out[i, : len(r)] = r
+    return torch.from_numpy(out)
+
+
 def closure_weights(shares: Sequence[np.ndarray], weight: float) -> torch.Tensor:
     """B × T: 1 + ``weight`` × each frame's bilabial share (``bilabial_shares``; see ``closure_weight``)."""
-    out = np.ones((len(shares), max(len(s) for s in shares)), np.float32)
-    for i, s in enumerate(shares):
-        out[i, : len(s)] += weight * s
-    return torch.from_numpy(out)
+    return 1.0 + weight * padded_rows(shares)
 
 
 def warm_start(model: JointAudioTextModel, styles: Sequence[str], model_dir: Path) -> str:
@@ -416,6 +453,11 @@ def train(
         log(f"resumed from {ckpt_path} after epoch {state['epoch']}")
     gap_direction = lip_gap_direction_for(dataset) if settings.lip_gap_weight > 0 else None
     shares = [bilabial_shares(p, settings.fps) for p, _ in train_items] if settings.closure_weight else None
+    contacts = (
+        [contact_frames(p, settings.fps, gap_direction) for p, _ in train_items]
+        if settings.contact_weight and gap_direction is not None
+        else None
+    )
     rng = np.random.default_rng(settings.seed)
     for _ in range(state["epoch"]):
         rng.permutation(len(train_items))  # replay the shuffles of the epochs already done
@@ -465,6 +507,9 @@ def train(
             if gap_direction is not None:
                 weights = closure_weights([shares[i] for i in idx], settings.closure_weight) if shares else None
                 loss = loss + settings.lip_gap_weight * lip_gap_loss(pred, target, lengths, gap_direction, weights)
+            if contacts is not None:
+                contact = padded_rows([contacts[i] for i in idx])
+                loss = loss + settings.contact_weight * contact_loss(pred, target, lengths, gap_direction, contact)
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
@@ -522,6 +567,7 @@ def training_summary(spec: str, settings: TrainSettings, train_items, val_items,
         "lip_gap_weight": settings.lip_gap_weight,
         "phone_features": settings.phone_features,
         "closure_weight": settings.closure_weight,
+        "contact_weight": settings.contact_weight,
         "emotion_share": settings.emotion_share,
         "emotion_only": settings.emotion_only,
         "init_from": settings.init_from,
