@@ -118,3 +118,20 @@ def test_without_torch_jobs_that_need_the_network_say_how_to_get_it(tmp_path):
         "        raise AssertionError('no error')\n" % (str(model_dir), str(model_dir))
     )
     assert heavy_modules_after(code, tmp_path) == []
+
+
+def test_the_preprocessing_workers_never_import_torch():
+    """The service's worker processes prepare requests with the model card alone: a model request served through
+    them leaves torch unimported there, as on a serving install, which has no torch to import."""
+    from speechmesh.pipeline import AnimateRequest, PipelineSettings
+    from speechmesh.server.pool import PoolSettings, WorkerPool
+
+    pool = WorkerPool(PipelineSettings(), PoolSettings(workers=1, prepare_mode="process"))
+    pool.start()
+    try:
+        animation = pool.run(AnimateRequest(audio=CLIP.read_bytes(), text="go forward ten meters"), timeout=120)
+        assert animation.weights.shape[0] > 50 and animation.weights.shape[1] == 52
+        loaded = pool._executor.submit(eval, f"sorted(m for m in {HEAVY!r} if m in __import__('sys').modules)")
+        assert loaded.result(timeout=60) == []
+    finally:
+        pool.close()

@@ -165,15 +165,20 @@ def cmd_serve(args: argparse.Namespace) -> int:
     """The REST service under uvicorn; flags override SPEECHMESH_* environment variables."""
     import os
 
-    import uvicorn
-
-    from .server.app import create_app
-    from .server.logging import configure_logging
+    from .server.pool import start_forkserver
     from .server.settings import ServerSettings
 
     flags = {k: v for k, v in vars(args).items() if k not in ("func", "command") and v is not None}
     os.environ.setdefault("SPEECHMESH_LOG_FORMAT", "json")  # a service logs JSON lines; SPEECHMESH_LOG_FORMAT=text
     settings = ServerSettings(**flags)
+    if settings.prepare_mode == "process":  # its preload takes seconds: let it run while the web stack imports
+        start_forkserver(settings.pool_settings().torch_threads)
+
+    import uvicorn
+
+    from .server.app import create_app
+    from .server.logging import configure_logging
+
     configure_logging(settings.log_format, settings.log_level)
     print(f"speechmesh: serving http://{settings.host}:{settings.port} and gRPC on port {settings.grpc_port}",
           file=sys.stderr)  # fmt: skip

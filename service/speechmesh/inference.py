@@ -28,7 +28,7 @@ from .onnx_export import DEFAULT_PROVIDERS, WEIGHTS_DIGEST_KEY, OnnxRunner, weig
 if TYPE_CHECKING:
     from .model import JointAudioTextModel
 
-Engine = Literal["onnx", "torch"]
+Engine = Literal["onnx", "torch", "card"]
 
 
 @dataclass
@@ -114,7 +114,8 @@ def onnx_graph_path(model_dir: str | Path) -> Path:
 
 class Predictor:
     """A loaded model directory. ``engine="onnx"`` (the serving default) reads only the card and runs the ONNX graph;
-    ``engine="torch"`` loads the network (needs the training extra)."""
+    ``engine="torch"`` loads the network (needs the training extra); ``engine="card"`` reads the card alone, for a
+    process that prepares requests but never runs the network (the service's preprocessing workers)."""
 
     def __init__(self, model_dir: str | Path, engine: Engine = "onnx", threads: int = 1,
                  providers: Sequence[str] | None = None) -> None:  # fmt: skip
@@ -134,6 +135,8 @@ class Predictor:
                     f"{graph} was exported from other weights than {weights}; export it again "
                     "(speechmesh export-onnx MODEL_DIR, with the training extra) or remove it."
                 )
+        elif engine == "card":
+            self.card = read_card(model_dir)
         else:
             self.model, self.card = load_model_dir(model_dir)
 
@@ -144,7 +147,8 @@ class Predictor:
     def run_batch(self, batch: BatchInputs) -> np.ndarray:
         if self._onnx is not None:
             return self._onnx(batch.mel, batch.text, batch.style, batch.lengths, batch.text_present, batch.emotion)
-        assert self.model is not None  # engine="torch"
+        if self.model is None:
+            raise RuntimeError("this Predictor reads only the model card (engine='card'); it cannot run the network")
         return run_torch(self.model, batch)
 
     @property

@@ -94,7 +94,7 @@ class Frames:
 @dataclass
 class PipelineSettings:
     model_dir: Path | None = None  # None: the bundled default model
-    engine: Literal["onnx", "torch"] = "onnx"
+    engine: Literal["onnx", "torch", "card"] = "onnx"  # card: read the model card only (see inference.Predictor)
     threads: int = 1
     onnx_providers: tuple[str, ...] = ("CPUExecutionProvider",)  # ONNX Runtime execution providers, preferred first
     fps: float = 25.0  # frame rate of the procedural backend when no model is loaded

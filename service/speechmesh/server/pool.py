@@ -178,7 +178,7 @@ def _set_compute_threads(n: int, *, preload_scipy: bool = False) -> Callable[[],
     Torch only when it is loaded: the ONNX engine never imports it, and importing it here would add seconds to every
     start-up. ``preload_scipy``: load scipy's own OpenBLAS first, so that the limit covers it, for a process that
     will run preprocessing in threads (avatar retargeting loads it later, beyond threadpoolctl's reach); processes
-    forked from the forkserver have the limit from their environment instead (``_start_forkserver``).
+    forked from the forkserver have the limit from their environment instead (``start_forkserver``).
     """
     if preload_scipy:
         import scipy.linalg  # noqa: F401 - see above
@@ -245,8 +245,10 @@ def limit_compute_threads(n: int, preload_scipy: bool = False) -> Callable[[], N
 
 def _init_process(settings: PipelineSettings, warmup: bool, torch_threads: int) -> None:
     global _WORKER_PIPELINE
-    # A worker only reads the model card; the torch engine skips building an ONNX Runtime session it never runs.
-    _WORKER_PIPELINE = Pipeline(replace(settings, engine="torch"))
+    # A worker prepares requests and never runs the network: it reads the model card alone. (It used to load the
+    # network with torch, which cost each worker seconds of imports, and on a serving install, which has no torch,
+    # made every model request fail in preparation.)
+    _WORKER_PIPELINE = Pipeline(replace(settings, engine="card"))
     _WORKER_PIPELINE.has_model  # noqa: B018 - load now, not on the first request
     if warmup:
         warm_up(_WORKER_PIPELINE)
@@ -256,11 +258,17 @@ def _init_process(settings: PipelineSettings, warmup: bool, torch_threads: int) 
 _THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
-def _start_forkserver(threads: int) -> None:
-    """Start this process's forkserver (once) with BLAS and OpenMP held to ``threads`` from their first load: a
-    library a worker loads only on some request is beyond threadpoolctl's reach at start-up."""
+FORKSERVER_PRELOAD = ["speechmesh.pipeline", "speechmesh.exporters", "speechmesh.server.preload"]
+
+
+def start_forkserver(threads: int) -> None:
+    """Start this process's forkserver (once; later calls return at once) with BLAS and OpenMP held to ``threads``
+    from their first load: a library a worker loads only on some request is beyond threadpoolctl's reach at
+    start-up. ``speechmesh serve`` calls it before it imports the web stack, so that the forkserver's preload
+    (seconds: the text model, pocketsphinx) runs beside those imports rather than after them."""
     from multiprocessing import forkserver
 
+    multiprocessing.get_context("forkserver").set_forkserver_preload(FORKSERVER_PRELOAD)
     saved = {name: os.environ.get(name) for name in _THREAD_VARIABLES}
     for name in _THREAD_VARIABLES:
         os.environ.setdefault(name, str(threads))  # an operator's own setting wins
@@ -440,9 +448,8 @@ class WorkerPool:
         # forkserver: workers fork from a clean single-threaded server that has imported the heavy modules once,
         # rather than from this process (threads, ONNX Runtime and OpenMP pools do not survive fork safely).
         ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["speechmesh.pipeline", "speechmesh.exporters", "speechmesh.server.preload"])
         if self._executor is None:  # at start; a replacement reuses the running forkserver (and leaves os.environ be)
-            _start_forkserver(s.torch_threads)
+            start_forkserver(s.torch_threads)
         return ProcessPoolExecutor(s.workers, mp_context=ctx, initializer=_init_process,
                                    initargs=(self.pipeline.settings, s.warmup, s.torch_threads))  # fmt: skip
 
