@@ -67,8 +67,40 @@ def animate_once(args: list[str], env: dict[str, str], out: Path) -> tuple[float
     return wall, {k: float(v) for k, v in _STAGE.findall(line)}
 
 
-def serve_once(env: dict[str, str], log_path: Path, timeout: float = 300.0) -> float:
-    """Seconds from starting `speechmesh serve` until /readyz answers 200; the server is then stopped."""
+def _proc_kib(pid: int, path: str, key: str) -> int:
+    for line in Path(f"/proc/{pid}/{path}").read_text().splitlines():
+        if line.startswith(key + ":"):
+            return int(line.split()[1])
+    return 0
+
+
+def process_memory(root: int) -> list[dict]:
+    """RSS and PSS (MiB) of the server process and every process under it, each named by its role. PSS divides
+    the pages that forked workers share copy-on-write among them, so the PSS column adds up to the real total."""
+    parent: dict[int, int] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # gone meanwhile
+        parent[int(stat.parent.name)] = int(fields[1])
+    tree, frontier = [root], [root]
+    while frontier:
+        frontier = [pid for pid, ppid in parent.items() if ppid in frontier]
+        tree += frontier
+    rows = []
+    for pid in tree:
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        role = ("server (REST, gRPC, model)" if pid == root else "forkserver" if "forkserver" in cmdline
+                else "resource tracker" if "resource_tracker" in cmdline else "preprocessing worker")  # fmt: skip
+        rows.append({"role": role, "rss_mib": round(_proc_kib(pid, "status", "VmRSS") / 1024, 1),
+                     "pss_mib": round(_proc_kib(pid, "smaps_rollup", "Pss") / 1024, 1)})  # fmt: skip
+    return rows
+
+
+def serve_once(env: dict[str, str], log_path: Path, timeout: float = 300.0) -> tuple[float, list[dict]]:
+    """Seconds from starting `speechmesh serve` until /readyz answers 200, and the memory of its processes then;
+    the server is then stopped."""
     import httpx2  # noqa: F401 - the readiness probe's client, imported before the clock starts
     from rest_common import free_port, start_serve, stop_serve
 
@@ -76,8 +108,9 @@ def serve_once(env: dict[str, str], log_path: Path, timeout: float = 300.0) -> f
     t0 = time.perf_counter()
     proc, _ = start_serve(args, log_path, env=env, timeout=timeout, poll=0.02)
     ready = time.perf_counter() - t0
+    memory = process_memory(proc.pid)
     stop_serve(proc, grace=30)
-    return ready
+    return ready, memory
 
 
 def summarise(first: float, walls: list[float], stages: list[dict[str, float]] | None = None) -> dict:
@@ -121,9 +154,11 @@ def main(argv: list[str] | None = None) -> int:
             results["cases"][name] = summarise(first, [w for w, _ in timed], [s for _, s in timed])
             print(name, json.dumps(results["cases"][name]), file=sys.stderr)
         if not args.no_serve:
-            first = serve_once(env, folder / "serve.log")
-            walls = [serve_once(env, folder / "serve.log") for _ in range(args.runs)]
-            results["cases"]["serve, until /readyz"] = summarise(first, walls)
+            first, _ = serve_once(env, folder / "serve.log")
+            timed = [serve_once(env, folder / "serve.log") for _ in range(args.runs)]
+            results["cases"]["serve, until /readyz"] = summarise(first, [w for w, _ in timed])
+            results["serve_memory_at_ready"] = timed[-1][1]
+            results["serve_memory_pss_total_mib"] = round(sum(m["pss_mib"] for m in timed[-1][1]), 1)
             print("serve", json.dumps(results["cases"]["serve, until /readyz"]), file=sys.stderr)
     results["command"] = "benchmarks/cold_start.py" + (f" --runs {args.runs}" if args.runs != 3 else "") + (
         " --no-serve" if args.no_serve else "") + (f" --write {args.write}" if args.write else "")  # fmt: skip
@@ -164,8 +199,21 @@ def write_docs(path: Path, results: dict) -> None:
         "| what | " + " | ".join(stage_names) + " |",
         "| --- |" + " ---: |" * len(stage_names),
         *stage_rows, "",
+        *memory_lines(results.get("serve_memory_at_ready", []), results.get("serve_memory_pss_total_mib", 0.0)),
     ])  # fmt: skip
     write_section(path, "Cold start", section, results, "cold_start")
+
+
+def memory_lines(memory: list[dict], total: float) -> list[str]:
+    """The serving processes' memory once ready (the last serve run), one row per process."""
+    if not memory:
+        return []
+    return [
+        "Memory of `speechmesh serve`'s processes once ready (default settings; MiB; PSS shares the pages forked "
+        f"processes hold in common among them, so it adds up: {total:.1f} MiB in all):", "",
+        "| process | RSS | PSS |", "| --- | ---: | ---: |",
+        *(f"| {m['role']} | {m['rss_mib']:.1f} | {m['pss_mib']:.1f} |" for m in memory), "",
+    ]  # fmt: skip
 
 
 if __name__ == "__main__":

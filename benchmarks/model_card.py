@@ -85,33 +85,55 @@ def trained_on(card, real_face: list[str], t: dict) -> list[str]:
 
 
 def recipe(card, t: dict) -> list[str]:
-    """What departs from the paper's training."""
+    """What departs from the paper's training (the settings of the model's last run)."""
     out = []
     if card.config.phone_dim:
         out.append(f"- Text input: the MiniLM word vectors plus {card.config.phone_dim} phone shares per frame "
                    "(`--phone-features`: which phones each frame covers, so the network can time its own closures).")  # fmt: skip
+    if card.config.n_emotions:
+        out.append(f"- Emotion input: {card.config.n_emotions} emotion weights per frame ([docs/emotion.md]"
+                   "(../../../../docs/emotion.md)); a share of the clips get a sampled emotion track and its FACS "
+                   "expression on their targets (`--emotion-share`).")  # fmt: skip
     if t.get("lip_gap_weight"):
         out.append(f"- Loss: MSE plus {t['lip_gap_weight']} × the lip-opening MSE on the default head"
                    + (f", whose P/B/M frames count 1 + {t['closure_weight']:g} times" if t.get("closure_weight") else "")
+                   + (f", plus {t['contact_weight']:g} × the network's own lip opening (L1) on the P/B/M frames where the"
+                      " target's lips are shut (`--contact-weight`: the MSE's pull fades as nearly-shut lips near"
+                      " their target, and left them a hair apart)" if t.get("contact_weight") else "")
                    + "; frames whose face was lost count nowhere.")  # fmt: skip
-    if t.get("init_from"):
-        out.append("- Warm start from the first default model (speechmesh-default-v1, teacher-only): its weights,"
-                   " new phone columns at zero, the new style at the mean of the old ones.")  # fmt: skip
     return out
 
 
-def emotion_lines(card, run: dict) -> list[str]:
-    """The emotion run of a model that trained only its emotion input on top of another."""
+def lineage(t: dict) -> list[dict]:
+    """The model's training runs, oldest first: each warm-started run keeps the one before it as ``init_training``."""
+    runs = []
+    while t:
+        runs.append(t)
+        t = t.get("init_training") or {}
+    return runs[::-1]
+
+
+def history_lines(runs: list[dict], budget_note: str = "") -> list[str]:
+    """One line per training run: where it started, what it trained, how long, and where it was best."""
+    out = []
+    for i, r in enumerate(runs):
+        start = f"from `{Path(str(r['init_from'])).name}`" if r.get("init_from") else "from scratch"
+        what = "only the weights the emotion input adds (`--emotion-only`)" if r.get("emotion_only") else "every weight"
+        extras = [f"emotions on {r['emotion_share']:.0%} of the clips" if r.get("emotion_share") else "",
+                  f"contact weight {r['contact_weight']:g}" if r.get("contact_weight") else ""]  # fmt: skip
+        out.append(
+            f"  {i + 1}. {start}, training {what}: {r.get('epochs')} epochs in {fmt(r.get('seconds', 0) / 3600, 2)} h, "
+            f"learning rate {r.get('lr')}" + "".join(f", {e}" for e in extras if e)
+            + f"; best validation loss {fmt(r.get('best_val_loss'), 6)} at epoch {r.get('best_epoch')}"
+            + (", the weights kept." if i == len(runs) - 1 else ".")
+        )  # fmt: skip
     return [
-        f"- **Emotion input** ({card.config.n_emotions} emotions per frame, [docs/emotion.md](../../../../docs/emotion.md)):"
-        f" then {run.get('epochs')} epochs ({fmt(run.get('seconds', 0) / 3600, 2)} h) on the same data training only the"
-        " weights that input adds (`--emotion-only`; every other weight is the model above, so without an emotion this"
-        f" model answers as it did). {run.get('emotion_share', 0):.0%} of the clips got a sampled emotion track and its"
-        f" FACS expression on their targets (`--emotion-share`); learning rate {run.get('lr')}; best validation loss"
-        f" (emotions included) {fmt(run.get('best_val_loss'), 6)} at epoch {run.get('best_epoch')}. The held-out,"
-        " real-speech and real-face numbers below were measured on the model it started from"
-        f" (`{Path(str(run.get('init_from'))).name}`), without emotion, which this model answers the same as; what the"
-        " emotions do is measured in docs/emotion.md.",
+        f"- Budget: {sum(r.get('epochs', 0) for r in runs)} epochs of the paper's 100 in "
+        f"{fmt(sum(r.get('seconds', 0) for r in runs) / 3600, 2)} h on the 2-core CPU machine (shared), in "
+        f"{len(runs)} warm-started runs (new text columns start at zero, a new style at the mean of the old ones, "
+        "the emotion input's weights at zero, so each run begins as the model before it):"
+        + (f" {budget_note}" if budget_note else ""),
+        *out,
     ]
 
 
@@ -188,11 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     write_card(args.model, card)
 
     t = card.training
-    # A model that trained only its emotion input (``--emotion-only``) keeps every other weight of the model it
-    # started from: its recipe is that model's, plus the emotion run.
-    emotion_run = t if t.get("emotion_only") else None
-    if emotion_run:
-        t = t.get("init_training") or t
+    runs = lineage(t)
     lines = [
         f"# Model card: {card.id}",
         "",
@@ -220,12 +238,9 @@ def main(argv: list[str] | None = None) -> int:
             " neutral, calm, soft or warm."
         ),
         *recipe(card, t),
-        f"- Adam, learning rate {t.get('lr')}, batch {t.get('batch_size')}, MSE, seed {t.get('seed')}; modality dropout "
+        f"- Adam, batch {t.get('batch_size')}, MSE, seed {t.get('seed')}; modality dropout "
         f"{t.get('text_dropout')} (the same model serves requests without a transcript).",
-        f"- Budget: {t.get('epochs')} epochs of the paper's 100 in {fmt(t.get('seconds', 0) / 3600, 2)} h on one CPU core "
-        f"(2-core machine, shared); best validation loss {fmt(t.get('best_val_loss'), 6)} at epoch {t.get('best_epoch')}."
-        + (f" {args.budget_note}" if args.budget_note else ""),
-        *(emotion_lines(card, emotion_run) if emotion_run else []),
+        *history_lines(runs, args.budget_note),
         "",
         "![Training curve](../../../../docs/images/training_curve.png)",
         "",

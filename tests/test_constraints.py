@@ -30,31 +30,36 @@ def speech_with_bilabials() -> list[tuple[Path, str]]:
 
 
 def test_served_model_closes_the_lips_where_the_raw_network_does_not(pipelines):
+    """The bundled network shuts its own lips at the bilabials now; the constraint is the safety net for a network
+    that does not, here the same output with the jaw held open (lips apart everywhere)."""
     served, raw = pipelines
     template = default_template()
-    closure = {"served": [], "raw": []}
+    jaw = ARKIT_BLENDSHAPES.index("jawOpen")
+    closure = {"served": [], "raw": [], "network": []}
     for path, text in speech_with_bilabials()[:3]:
         audio = decode_audio(path)
         prep = served.prepare(AnimateRequest(audio=audio, text=text))
         phones = prep.features.phones
         assert any(p.phone in BILABIALS for p in phones), path.name
-        out = served.infer([prep])[0]
+        network = served.infer([prep])[0]
+        out = network.copy()
+        out[:, jaw] = np.maximum(out[:, jaw], 0.4)  # a network that leaves the lips apart
         a_served = served.finish(prep, out)
         a_raw = raw.finish(prep, out)  # the same network output, without the constraint
         assert a_served.metadata["bilabials_closed"] >= 1
         mask = speaking_mask(prep.features.words, a_served.n_frames, a_served.fps)
-        for key, anim in (("served", a_served), ("raw", a_raw)):
+        for key, anim in (("served", a_served), ("raw", a_raw), ("network", raw.finish(prep, network))):
             gap = lip_gap(anim.weights, template, anim.weight_names)
             closure[key].append(bilabial_closure(gap, phones, anim.fps, mask))
         # only the lips change: the jaw, the upper face and everything away from a bilabial are the network's
-        jaw = ARKIT_BLENDSHAPES.index("jawOpen")
         np.testing.assert_array_equal(a_served.weights[:, jaw], a_raw.weights[:, jaw])
         close = a_served.weights[:, ARKIT_BLENDSHAPES.index("mouthClose")]
         assert np.all(close <= a_served.weights[:, jaw] + 1e-6)  # lips never pushed through each other
         brow = ARKIT_BLENDSHAPES.index("browInnerUp")
         np.testing.assert_array_equal(a_served.weights[:, brow], a_raw.weights[:, brow])
     assert min(closure["served"]) >= 0.8
-    assert np.mean(closure["served"]) > np.mean(closure["raw"])
+    assert np.mean(closure["served"]) > np.mean(closure["raw"]) + 0.5
+    assert min(closure["network"]) >= 0.8  # and the bundled network, unconstrained, shuts its own
 
 
 def test_constraint_leaves_other_rigs_and_phone_free_requests_alone():
