@@ -77,22 +77,20 @@ def _proc_kib(pid: int, path: str, key: str) -> int:
 def process_memory(root: int) -> list[dict]:
     """RSS and PSS (MiB) of the server process and every process under it, each named by its role. PSS divides
     the pages that forked workers share copy-on-write among them, so the PSS column adds up to the real total."""
-    parent: dict[int, int] = {}
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue  # gone meanwhile
-        parent[int(stat.parent.name)] = int(fields[1])
-    tree, frontier = [root], [root]
-    while frontier:
-        frontier = [pid for pid, ppid in parent.items() if ppid in frontier]
-        tree += frontier
+    from rest_common import parent_of, process_tree
+
+    def cmdline(pid: int) -> str:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+
+    tree = sorted(process_tree(root))
+    parent = {pid: parent_of(pid) for pid in tree}
+    forkservers = {pid for pid in tree if parent[pid] == root and "forkserver" in cmdline(pid)}
     rows = []
     for pid in tree:
-        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-        role = ("server (REST, gRPC, model)" if pid == root else "forkserver" if "forkserver" in cmdline
-                else "resource tracker" if "resource_tracker" in cmdline else "preprocessing worker")  # fmt: skip
+        # a worker forked from the forkserver has the forkserver's command line: tell them apart by parent
+        role = ("server (REST, gRPC, model)" if pid == root else "forkserver" if pid in forkservers
+                else "preprocessing worker" if parent[pid] in forkservers
+                else "resource tracker" if "resource_tracker" in cmdline(pid) else "other")  # fmt: skip
         rows.append({"role": role, "rss_mib": round(_proc_kib(pid, "status", "VmRSS") / 1024, 1),
                      "pss_mib": round(_proc_kib(pid, "smaps_rollup", "Pss") / 1024, 1)})  # fmt: skip
     return rows

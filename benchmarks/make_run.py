@@ -5,7 +5,9 @@
 Clones this repository (its committed HEAD) into a temporary folder, then runs `make run` there with empty pip and
 npm caches (as on a fresh machine) and SPEECHMESH_PORT set to a free loopback port, and times: the virtualenv with
 the runtime set installed (its stamp file appears), and /readyz answering 200. It also records the virtualenv's
-size and whether torch got installed (it must not: serving needs only requirements-runtime.lock).
+size and whether torch got installed (it must not: serving needs only requirements-runtime.lock). Then it animates
+one real clip with its transcript through that server (the bundled model, JSON weights): a serving install that
+is up but cannot animate is a failure, not a time.
 """
 
 from __future__ import annotations
@@ -57,6 +59,7 @@ def run(timeout: float) -> dict:
             except httpx.TransportError:
                 pass
             time.sleep(0.5)
+        animated = animate_once(port) if ready_s is not None else None
     finally:
         os.killpg(proc.pid, signal.SIGTERM)
         proc.wait(60)
@@ -65,6 +68,8 @@ def run(timeout: float) -> dict:
     tail = (work / "make-run.log").read_text(errors="replace")[-3000:]
     if ready_s is None:
         raise SystemExit(f"make run did not serve within {timeout:.0f} s; the log's tail:\n{tail}")
+    if animated["status"] != 200:
+        raise SystemExit(f"make run serves, but POST /v1/animate answered {animated}; the log's tail:\n{tail}")
     return {
         "venv_installed_s": round(venv_s, 1) if venv_s is not None else None,
         "ready_s": round(ready_s, 1),
@@ -72,7 +77,22 @@ def run(timeout: float) -> dict:
         "met": ready_s <= TARGET_S,
         "venv_mib": tree_mib(venv),
         "torch_installed": torch_installed,
+        "animate": animated,
     }
+
+
+def animate_once(port: int) -> dict:
+    """One POST /v1/animate of a real clip with its transcript: the status, and the frames and model it answered."""
+    import httpx2 as httpx
+
+    clip = ROOT.parent / "shared" / "speech" / "cmusphinx_goforward.wav"
+    r = httpx.post(f"http://127.0.0.1:{port}/v1/animate", timeout=120,
+                   files={"audio": (clip.name, clip.read_bytes(), "audio/wav")},
+                   data={"text": "go forward ten meters", "format": "json"})  # fmt: skip
+    if r.status_code != 200:
+        return {"status": r.status_code, "body": r.text[:500]}
+    body = r.json()
+    return {"status": 200, "frames": body["frame_count"], "model": r.headers.get("x-model", "")}
 
 
 def render(r: dict) -> str:
@@ -84,12 +104,17 @@ def render(r: dict) -> str:
         f"timed until /readyz answers. Machine: {r['machine']}. Command: `.venv/bin/python benchmarks/make_run.py "
         f"--write docs/deployment.md`; {results_note(RESULTS)}.",
         "",
-        "| runtime venv installed (s) | serving (s) | target (s) | venv (MiB) | torch installed |",
-        "|---:|---:|---:|---:|---|",
+        "| runtime venv installed (s) | serving (s) | target (s) | venv (MiB) | torch installed | animates a clip |",
+        "|---:|---:|---:|---:|---|---|",
         f"| {x['venv_installed_s']} | {x['ready_s']} | {x['target_s']:.0f} | {x['venv_mib']} | "
-        f"{'yes' if x['torch_installed'] else 'no'} |",
+        f"{'yes' if x['torch_installed'] else 'no'} | {animates(x)} |",
         "",
     ])  # fmt: skip
+
+
+def animates(x: dict) -> str:
+    a = x.get("animate")
+    return f"yes ({a['frames']} frames)" if a and a.get("status") == 200 else "no"
 
 
 def main() -> int:

@@ -54,6 +54,8 @@ def inputs(cfg, frames: int) -> tuple[np.ndarray, ...]:
         np.full((1, cfg.n_styles), 1.0 / cfg.n_styles, np.float32),
         np.array([frames], np.int64),
         np.ones(1, np.float32),
+        # a model with the emotion input takes an emotion per frame (its cost does not depend on which)
+        *([rng.uniform(0, 1, (1, frames, cfg.n_emotions)).astype(np.float32)] if cfg.n_emotions else []),
     )
 
 
@@ -170,7 +172,7 @@ def profile(path: Path, feeds: tuple, runs: int) -> dict[str, float]:
         opts.profile_file_prefix = str(Path(tmp) / "model_stage")
         session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         for _ in range(runs + 1):  # the first call warms up and is left out below
-            session.run(None, dict(zip(INPUT_NAMES, feeds, strict=True)))
+            session.run(None, dict(zip(INPUT_NAMES[: len(feeds)], feeds, strict=True)))
         events = json.loads(Path(session.end_profiling()).read_text())
     kept = defaultdict(float)
     node_events = [e for e in events if e.get("cat") == "Node" and e["name"].endswith("_kernel_time")]

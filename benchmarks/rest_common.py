@@ -65,13 +65,18 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
 
 
+def parent_of(pid: int | str) -> int:
+    """A process's parent id, from /proc."""
+    return int(_stat_fields(pid)[1])
+
+
 def process_tree(root: int) -> set[int]:
     """``root`` and its descendants (for a server: the forkserver and the preprocessing processes), from /proc."""
     parents = {}
     for entry in os.listdir("/proc"):
         if entry.isdigit():
             try:
-                parents[int(entry)] = int(_stat_fields(entry)[1])
+                parents[int(entry)] = parent_of(entry)
             except (OSError, IndexError, ValueError):  # ended meanwhile
                 continue
     tree, grew = {root}, True
