@@ -202,15 +202,26 @@ def fixed_batch(cfg: ModelConfig):
 SAVED_FORWARD = Path(__file__).parent / "data" / "default_model_forward.npz"
 
 
-def test_the_bundled_model_loads_and_gives_the_outputs_it_gave_before_the_config_split():
-    """tests/data/default_model_forward.npz: the bundled model's output on this fixed input, saved before the
-    architecture config lost its training-only keys and the fusion became a module (the same weights, same keys)."""
+def saved_forward(card) -> np.ndarray:
+    """The saved output, after checking it was saved from this bundled model (a new bundled model saves its own)."""
+    saved = np.load(SAVED_FORWARD)
+    assert str(saved["model_id"]) == card.id, (
+        f"{SAVED_FORWARD.name} holds {saved['model_id']}'s forward, the bundled model is {card.id}: save the new "
+        "model's (its torch forward of fixed_batch) when the bundled model is replaced"
+    )
+    return saved["output"]
+
+
+def test_the_bundled_model_loads_and_gives_the_outputs_it_gave_when_saved():
+    """tests/data/default_model_forward.npz: the bundled model's output on this fixed input, saved when the model was
+    bundled (first before the architecture config lost its training-only keys and the fusion became a module): any
+    change to the model code, the weights' loading or the config that moves the outputs shows here."""
     model, card = load_model_dir(BUNDLED)
     assert card.training["text_dropout"] == 0.3  # the old card's config key, now where training settings live
     b = fixed_batch(model.cfg)
     with torch.no_grad():
         out = model(*(torch.from_numpy(a) for a in (b.mel, b.text, b.style, b.lengths, b.text_present))).numpy()
-    np.testing.assert_allclose(out, np.load(SAVED_FORWARD)["output"], atol=1e-5)
+    np.testing.assert_allclose(out, saved_forward(card), atol=1e-5)
 
 
 def test_the_shipped_graph_is_the_bundled_weights():
@@ -220,7 +231,7 @@ def test_the_shipped_graph_is_the_bundled_weights():
     assert (BUNDLED / "model.onnx").is_file()
     predictor = Predictor(BUNDLED)
     out = predictor.run_batch(fixed_batch(predictor.card.config))
-    np.testing.assert_allclose(out, np.load(SAVED_FORWARD)["output"], atol=1e-5)
+    np.testing.assert_allclose(out, saved_forward(predictor.card), atol=1e-5)
 
 
 @pytest.mark.parametrize(("field", "value", "says"), [
