@@ -82,11 +82,18 @@ def process_memory(root: int) -> list[dict]:
     def cmdline(pid: int) -> str:
         return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
 
-    tree = sorted(process_tree(root))
-    parent = {pid: parent_of(pid) for pid in tree}
+    parent = {}
+    for pid in sorted(process_tree(root)):
+        try:
+            parent[pid] = parent_of(pid)
+        except OSError:
+            continue  # ended since the scan
+    tree = list(parent)
     forkservers = {pid for pid in tree if parent[pid] == root and "forkserver" in cmdline(pid)}
     rows = []
     for pid in tree:
+        if not Path(f"/proc/{pid}").exists():
+            continue  # ended since the scan
         # a worker forked from the forkserver has the forkserver's command line: tell them apart by parent
         role = ("server (REST, gRPC, model)" if pid == root else "forkserver" if pid in forkservers
                 else "preprocessing worker" if parent[pid] in forkservers

@@ -85,10 +85,15 @@ def animate_once(port: int) -> dict:
     """One POST /v1/animate of a real clip with its transcript: the status, and the frames and model it answered."""
     import httpx2 as httpx
 
-    clip = ROOT.parent / "shared" / "speech" / "cmusphinx_goforward.wav"
-    r = httpx.post(f"http://127.0.0.1:{port}/v1/animate", timeout=120,
-                   files={"audio": (clip.name, clip.read_bytes(), "audio/wav")},
-                   data={"text": "go forward ten meters", "format": "json"})  # fmt: skip
+    from shared_data import SPEECH
+
+    clip = SPEECH / "cmusphinx_goforward.wav"
+    try:
+        r = httpx.post(f"http://127.0.0.1:{port}/v1/animate", timeout=120,
+                       files={"audio": (clip.name, clip.read_bytes(), "audio/wav")},
+                       data={"text": "go forward ten meters", "format": "json"})  # fmt: skip
+    except httpx.TransportError as exc:  # the server died or hung: reported with the log, not as a traceback
+        return {"status": None, "body": f"{type(exc).__name__}: {exc}"}
     if r.status_code != 200:
         return {"status": r.status_code, "body": r.text[:500]}
     body = r.json()

@@ -104,15 +104,6 @@ def recipe(card, t: dict) -> list[str]:
     return out
 
 
-def lineage(t: dict) -> list[dict]:
-    """The model's training runs, oldest first: each warm-started run keeps the one before it as ``init_training``."""
-    runs = []
-    while t:
-        runs.append(t)
-        t = t.get("init_training") or {}
-    return runs[::-1]
-
-
 def history_lines(runs: list[dict], budget_note: str = "") -> list[str]:
     """One line per training run: where it started, what it trained, how long, and where it was best."""
     out = []
@@ -130,8 +121,14 @@ def history_lines(runs: list[dict], budget_note: str = "") -> list[str]:
     return [
         f"- Budget: {sum(r.get('epochs', 0) for r in runs)} epochs of the paper's 100 in "
         f"{fmt(sum(r.get('seconds', 0) for r in runs) / 3600, 2)} h on the 2-core CPU machine (shared), in "
-        f"{len(runs)} warm-started runs (new text columns start at zero, a new style at the mean of the old ones, "
-        "the emotion input's weights at zero, so each run begins as the model before it):"
+        f"{len(runs)} run{'s' if len(runs) > 1 else ''}"
+        + (
+            " (a warm start: new text columns start at zero, a new style at the mean of the old ones, the emotion"
+            " input's weights at zero, so each run begins as the model before it)"
+            if any(r.get("init_from") for r in runs)
+            else ""
+        )
+        + ":"
         + (f" {budget_note}" if budget_note else ""),
         *out,
     ]
@@ -210,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     write_card(args.model, card)
 
     t = card.training
-    runs = lineage(t)
+    runs = card.training_runs()
     lines = [
         f"# Model card: {card.id}",
         "",

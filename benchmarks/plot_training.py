@@ -23,11 +23,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
     card = read_card(args.model_dir)
-    runs, t = [], card.training
-    while t:
-        runs.append(t)
-        t = t.get("init_training") or {}
-    runs.reverse()
+    runs = card.training_runs()
     fig, ax = plt.subplots(figsize=(7, 4))
     offset = 0
     for i, run in enumerate(runs):

@@ -135,6 +135,17 @@ def test_settings_at_odds_are_refused_with_what_to_add(weights_manifest, tmp_pat
     err = capsys.readouterr().err
     assert "training settings" in err and "--lip-gap-weight" in err
     assert not (tmp_path / "m").exists()  # refused before any work
+    assert main([*args, "--lip-gap-weight", "0.5", "--contact-weight", "-1"]) == 2
+    assert "must be 0 or more" in capsys.readouterr().err
+
+
+def test_lip_losses_on_targets_without_a_lip_opening_are_refused(biwi_layout, tmp_path, capsys):
+    """Vertex targets of another mesh have no default-head lip opening to pull on: say so, do not train silently
+    without the loss asked for."""
+    args = ["train", "--dataset", f"faceformer:{biwi_layout}", "--out", str(tmp_path / "m"), "--epochs", "1",
+            "--lip-gap-weight", "0.5"]  # fmt: skip
+    assert main(args) == 2
+    assert "need ARKit weights on the default head" in capsys.readouterr().err
 
 
 def test_evaluate_reports_weight_errors_by_face_region(weights_manifest, tmp_path, capsys):

@@ -44,6 +44,15 @@ class ModelCard:
         d["config"] = self.config.to_dict()
         return {"format": CARD_FORMAT, **d}
 
+    def training_runs(self) -> list[dict[str, Any]]:
+        """The training runs this model descends from, oldest first: a warm-started run keeps the card's training
+        of the model it started from as ``init_training``."""
+        runs, t = [], self.training
+        while t:
+            runs.append(t)
+            t = t.get("init_training") or {}
+        return runs[::-1]
+
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> ModelCard:
         d = dict(d)

@@ -90,6 +90,9 @@ class TrainSettings:
         share = self.emotion_share
         if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0 <= share <= 1:
             raise ValueError(f"emotion_share must be a probability in [0, 1], got {share!r}.")
+        if self.contact_weight < 0 or self.lip_gap_weight < 0 or self.closure_weight < 0:
+            raise ValueError("lip_gap_weight, closure_weight and contact_weight must be 0 or more (a negative weight "
+                             "would reward parted lips).")  # fmt: skip
         if self.contact_weight and not self.lip_gap_weight:
             raise ValueError("contact_weight pulls on the lip opening the lip-gap loss measures: give lip_gap_weight "
                              "above 0 too (--lip-gap-weight).")  # fmt: skip
@@ -263,9 +266,11 @@ def bilabial_shares(item: Prepared, fps: float) -> np.ndarray:
 
 
 def contact_frames(item: Prepared, fps: float, direction: torch.Tensor) -> np.ndarray:
-    """(T,) float 0/1: frames a P, B or M phone covers where the target's lips are shut, by the measure the
-    lip-sync metrics use (opening at most ``CLOSED_SHARE`` of the clip's median opening). Lost-face frames
-    (NaN targets) are never contact frames."""
+    """(T,) float 0/1: frames a P, B or M phone covers, by any share, where the target's lips are shut: opening at
+    most ``CLOSED_SHARE`` of the median over the clip's frames with a target. (The metrics take that median over
+    speaking frames only; over the whole clip, silences included, the bar is a little lower, so a frame counted
+    here is shut by their measure too.) Lost-face frames (NaN targets) are never contact frames. Computed from the
+    targets before an emotion is added: ``apply_emotion`` keeps the lip closures."""
     from .lipsync_metrics import CLOSED_SHARE
 
     target = np.asarray(item.target, dtype=np.float64)
@@ -452,6 +457,9 @@ def train(
         torch.set_rng_state(ckpt["torch_rng"])
         log(f"resumed from {ckpt_path} after epoch {state['epoch']}")
     gap_direction = lip_gap_direction_for(dataset) if settings.lip_gap_weight > 0 else None
+    if settings.lip_gap_weight > 0 and gap_direction is None:
+        raise DatasetError("lip_gap_weight (and contact_weight) need ARKit weights on the default head, which this "
+                           "dataset's targets are not: train without them.")  # fmt: skip
     shares = [bilabial_shares(p, settings.fps) for p, _ in train_items] if settings.closure_weight else None
     contacts = (
         [contact_frames(p, settings.fps, gap_direction) for p, _ in train_items]

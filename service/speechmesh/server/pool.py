@@ -245,9 +245,8 @@ def limit_compute_threads(n: int, preload_scipy: bool = False) -> Callable[[], N
 
 def _init_process(settings: PipelineSettings, warmup: bool, torch_threads: int) -> None:
     global _WORKER_PIPELINE
-    # A worker prepares requests and never runs the network: it reads the model card alone. (It used to load the
-    # network with torch, which cost each worker seconds of imports, and on a serving install, which has no torch,
-    # made every model request fail in preparation.)
+    # A worker prepares requests and never runs the network: it reads the model card alone (loading the network
+    # would need torch, which a serving install lacks, and cost each worker seconds of imports).
     _WORKER_PIPELINE = Pipeline(replace(settings, engine="card"))
     _WORKER_PIPELINE.has_model  # noqa: B018 - load now, not on the first request
     if warmup:
