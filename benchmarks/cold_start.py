@@ -76,30 +76,28 @@ def _proc_kib(pid: int, path: str, key: str) -> int:
 
 def process_memory(root: int) -> list[dict]:
     """RSS and PSS (MiB) of the server process and every process under it, each named by its role. PSS divides
-    the pages that forked workers share copy-on-write among them, so the PSS column adds up to the real total."""
+    the pages that forked workers share copy-on-write among them, so the PSS column adds up to the real total.
+    A process that ends while it is read is left out."""
     from rest_common import parent_of, process_tree
 
-    def cmdline(pid: int) -> str:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-
-    parent = {}
+    seen = {}  # pid -> (parent, command line)
     for pid in sorted(process_tree(root)):
         try:
-            parent[pid] = parent_of(pid)
+            seen[pid] = parent_of(pid), Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
         except OSError:
-            continue  # ended since the scan
-    tree = list(parent)
-    forkservers = {pid for pid in tree if parent[pid] == root and "forkserver" in cmdline(pid)}
+            continue
+    forkservers = {pid for pid, (ppid, cmd) in seen.items() if ppid == root and "forkserver" in cmd}
     rows = []
-    for pid in tree:
-        if not Path(f"/proc/{pid}").exists():
-            continue  # ended since the scan
+    for pid, (ppid, cmd) in seen.items():
         # a worker forked from the forkserver has the forkserver's command line: tell them apart by parent
         role = ("server (REST, gRPC, model)" if pid == root else "forkserver" if pid in forkservers
-                else "preprocessing worker" if parent[pid] in forkservers
-                else "resource tracker" if "resource_tracker" in cmdline(pid) else "other")  # fmt: skip
-        rows.append({"role": role, "rss_mib": round(_proc_kib(pid, "status", "VmRSS") / 1024, 1),
-                     "pss_mib": round(_proc_kib(pid, "smaps_rollup", "Pss") / 1024, 1)})  # fmt: skip
+                else "preprocessing worker" if ppid in forkservers
+                else "resource tracker" if "resource_tracker" in cmd else "other")  # fmt: skip
+        try:
+            rss, pss = _proc_kib(pid, "status", "VmRSS"), _proc_kib(pid, "smaps_rollup", "Pss")
+        except OSError:
+            continue
+        rows.append({"role": role, "rss_mib": round(rss / 1024, 1), "pss_mib": round(pss / 1024, 1)})
     return rows
 
 

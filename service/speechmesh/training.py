@@ -461,10 +461,8 @@ def train(
         raise DatasetError("lip_gap_weight (and contact_weight) need ARKit weights on the default head, which this "
                            "dataset's targets are not: train without them.")  # fmt: skip
     shares = [bilabial_shares(p, settings.fps) for p, _ in train_items] if settings.closure_weight else None
-    contacts = (
-        [contact_frames(p, settings.fps, gap_direction) for p, _ in train_items]
-        if settings.contact_weight and gap_direction is not None
-        else None
+    contacts = (  # contact_weight needs lip_gap_weight (TrainSettings), so gap_direction is set here
+        [contact_frames(p, settings.fps, gap_direction) for p, _ in train_items] if settings.contact_weight else None
     )
     rng = np.random.default_rng(settings.seed)
     for _ in range(state["epoch"]):
