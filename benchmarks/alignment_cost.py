@@ -1,22 +1,22 @@
-"""What forced alignment costs, with a transcript and with caller word timestamps, old way against new, in one run.
+"""What forced alignment costs and where it puts the boundaries: pocketsphinx's two-pass decoder against the numpy
+aligner that replaced it (same acoustic model), side by side in one run.
 
     .venv/bin/python benchmarks/alignment_cost.py [--corpus-step 12] --write docs/benchmarks.md   # a few minutes
 
 On the real clips of ../shared/speech and every Nth clip of ../shared/corpus, each with its transcript:
 
-- transcript: ``alignment.align`` as it was (``REUSE_WORD_SEARCH = False``: a transcript with guessed words is
-  searched twice at word level, once with a grammar that may skip them and once to align) and as it is (that one
-  search is the alignment's word pass too);
-- caller word timestamps: ``alignment.phones_for_words`` with the words the old aligner found (their times rounded
-  to 1 ms), as it was (``group_words=0``: the whole clip aligned at once) and as it is (groups of
-  ``CALLER_GROUP_WORDS`` words, and of 8, each over its own span); the same for the LibriVox clips of
-  ../shared/speech end to end (about 25 s), where aligning the whole clip at once costs most.
+- **pocketsphinx** (the aligner before): the word search (``set_align_text``) then the phone/state search
+  (``set_alignment``) with ``-topn 2``, as ``alignment.py`` ran them;
+- **numpy**: ``alignment.align`` (coarse stage, then the banded exact search), and ``alignment.phones_for_words``
+  given the words it found (their times rounded to 1 ms); and ``align`` with the band switched off, to show what
+  the band costs in agreement.
 
-CPU is the calling thread's CPU time (``time.thread_time``) per second of audio, after a warm-up that makes the
-decoders. Boundaries: how far the new phone boundaries lie from the old ones (ms), over the words whose phones are
-the same in both (another pronunciation variant is counted, not measured); for caller words only the boundaries
-inside words (the caller's word edges are kept as given, so they always agree). ``--write`` replaces the section
-"Forced alignment: CPU and boundaries" of that file and writes docs/results/alignment_cost.json.
+CPU is the calling thread's CPU time (``time.thread_time``) per second of audio, after a warm-up, with BLAS on one
+thread (as the service runs it). Boundaries: phone starts of the numpy aligner against pocketsphinx's (ms), over
+the clips where both chose the same phones and pauses (another pronunciation or pause is counted, not measured);
+word edges over every clip. Fit: the per-frame score gap ``alignment.MIN_FIT_PER_FRAME`` is a threshold on, for
+each clip with its own transcript and with another clip's. ``--write`` replaces the section "Forced alignment:
+CPU and boundaries" of that file and writes docs/results/alignment_cost.json.
 """
 
 from __future__ import annotations
@@ -28,19 +28,20 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy loads: the service's workers run one thread
+
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from rest_common import ROOT, machine, publish, results_note  # noqa: E402
 
 from speechmesh import alignment as A  # noqa: E402
-from speechmesh.audio import Audio, decode_audio  # noqa: E402
+from speechmesh.audio import decode_audio  # noqa: E402
 from speechmesh.words import Word  # noqa: E402
 
 TITLE = "Forced alignment: CPU and boundaries"
 RESULTS = "alignment_cost"
 SHARED = ROOT.parent / "shared"
-GROUPS = sorted({A.CALLER_GROUP_WORDS, 8})  # the default group size and a smaller one
 
 
 def clips(corpus_step: int) -> list[tuple[str, object, str]]:
@@ -58,170 +59,199 @@ def timed(fn, *args, **kwargs):
     return out, time.thread_time() - t0
 
 
-def by_word(phones: list) -> dict[int, list]:
-    out: dict[int, list] = {}
-    for p in phones:
-        out.setdefault(p.word_index, []).append(p)
+class Pocketsphinx:
+    """The two-pass alignment ``alignment.py`` ran before, on one decoder."""
+
+    def __init__(self) -> None:
+        import pocketsphinx
+
+        pocketsphinx.set_loglevel("FATAL")
+        self.dec = pocketsphinx.Decoder(lm=None, bestpath=False, loglevel="FATAL", topn=2)
+
+    def align(self, pcm: bytes, words: list[str]) -> list[tuple[str, int, int, list[tuple[str, int]]]] | None:
+        """(word, start frame, frames, [(phone, start frame)]) with pauses as "<sil>", or None (lost the path)."""
+        dec = self.dec
+        for word in words:
+            if not dec.lookup_word(word):  # a guessed pronunciation, as the old aligner added them
+                dec.add_word(word, " ".join(A.word_phones(word)), True)
+        dec.set_align_text(" ".join(words))
+        for second in (False, True):
+            if second:
+                dec.set_alignment()
+            dec.reinit_feat()
+            dec.start_utt()
+            dec.process_raw(pcm, full_utt=True)
+            dec.end_utt()
+            if not second and dec.hyp() is None:
+                return None
+        alignment = dec.get_alignment()
+        return [(w.name, int(w.start), int(w.duration), [(p.name, int(p.start)) for p in w]) for w in alignment]
+
+
+def sequence(aligned: list[tuple[str, int, int, list[tuple[str, int]]]]) -> list[tuple[str, int]]:
+    """(phone, start frame) of every phone, a pause as one "SIL"."""
+    out = []
+    for name, start, _, phones in aligned:
+        out += [("SIL", start)] if name.startswith("<") else phones
     return out
 
 
-def compare(new: list, old: list, inner_only: bool) -> tuple[list[float], int, int]:
-    """Boundary differences (ms) over words with the same phones; and how many words had the same / other phones."""
-    diffs, same, other = [], 0, 0
-    a, b = by_word(new), by_word(old)
-    for k in sorted(set(a) | set(b)):
-        x, y = a.get(k, []), b.get(k, [])
-        if [p.phone for p in x] != [p.phone for p in y]:
-            other += 1
-            continue
-        same += 1
-        edges = [(p.start, q.start) for p, q in zip(x, y, strict=True)] + [(x[-1].end, y[-1].end)]
-        if inner_only:
-            edges = edges[1:-1]
-        diffs += [abs(u - v) * 1000 for u, v in edges]
-    return diffs, same, other
+def numpy_sequence(result: A.Alignment, n_frames: int) -> list[tuple[str, int]]:
+    """The same for an ``Alignment``: a gap between phones is a pause."""
+    out, end = [], 0
+    for p in result.phones:
+        start = round(p.start / A.FRAME_S)
+        if start > end:
+            out.append(("SIL", end))
+        out.append((p.phone, start))
+        end = round(p.end / A.FRAME_S)
+    if result.phones and end < n_frames - 1:
+        out.append(("SIL", end))
+    return out
 
 
-def stats(diffs: list[float]) -> dict:
-    if not diffs:
+def stats(values: list[float]) -> dict:
+    if not values:
         return {"n": 0}
-    return {"n": len(diffs), "p50": round(float(np.percentile(diffs, 50)), 1),
-            "p95": round(float(np.percentile(diffs, 95)), 1), "max": round(max(diffs), 1)}  # fmt: skip
-
-
-def caller_rows(audio, words: list[Word], old: list, groups: list[int]) -> dict:
-    """CPU (s) and boundaries inside words of phones_for_words with each group size, against ``old``."""
-    out = {}
-    for g in groups:
-        new, t = timed(A.phones_for_words, audio, words, group_words=g)
-        d, s, o = compare(new, old, inner_only=True)
-        out[g] = (t, d, s, o)
-    return out
-
-
-def long_clip(data: list) -> tuple[Audio, str]:
-    """The LibriVox clips of ../shared/speech end to end (one reader, about 25 s)."""
-    parts = [(a, t) for name, a, t in data if name.startswith("librivox")]
-    return Audio(np.concatenate([a.samples for a, _ in parts])), " ".join(t for _, t in parts)
+    v = np.asarray(values)
+    return {"n": len(v), "p50": round(float(np.percentile(v, 50)), 1), "p95": round(float(np.percentile(v, 95)), 1),
+            "max": round(float(v.max()), 1), "mean": round(float(v.mean()), 2)}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--corpus-step", type=int, default=12, help="every Nth clip of ../shared/corpus")
-    p.add_argument("--write", type=Path, help=f"replace the '## {TITLE}' section of this Markdown file and write "
-                   f"docs/results/{RESULTS}.json")  # fmt: skip
+    p.add_argument("--write", type=Path, help="replace the section in this markdown file (docs/benchmarks.md)")
     args = p.parse_args(argv)
+
     data = clips(args.corpus_step)
-    A.align(data[0][1], data[0][2])  # warm-up: this thread's decoders
-    cpu = {k: 0.0 for k in ("transcript_old", "transcript_new", "caller_old")}
-    seconds = {"all": 0.0, "guessed": 0.0}
-    guessed_cpu = {"old": 0.0, "new": 0.0}
-    diffs: dict[str, list[float]] = {"transcript": []}
-    words_same = {"transcript": [0, 0]}
-    aligned = with_guesses = 0
-    for _name, audio, text in data:
-        A.REUSE_WORD_SEARCH = False
-        old, t_old = timed(A.align, audio, text)
-        A.REUSE_WORD_SEARCH = True
-        new, t_new = timed(A.align, audio, text)
-        if not (old.ok and new.ok):
+    ps = Pocketsphinx()
+    first = data[0]
+    A.align(first[1], first[2])  # warm-up: the model files, the dictionary
+    ps.align(A._pcm16(first[1]).tobytes(), [w.word for w in A.align(first[1], first[2]).words])
+
+    cpu = {"pocketsphinx": 0.0, "numpy": 0.0, "numpy_unbanded": 0.0, "numpy_caller_words": 0.0}
+    phone_diffs: dict[str, list[float]] = {"numpy": [], "numpy_unbanded": []}
+    word_diffs: dict[str, list[float]] = {"numpy": [], "numpy_unbanded": []}
+    same = {"numpy": 0, "numpy_unbanded": 0}
+    inside_words: list[float] = []
+    fit_own, fit_other = [], []
+    seconds = 0.0
+    compared = 0
+    for k, (_name, audio, transcript) in enumerate(data):
+        mine, t_np = timed(A.align, audio, transcript)
+        if not mine.ok:
+            print(f"  {_name}: {mine.message}", file=sys.stderr)
             continue
-        aligned += 1
-        seconds["all"] += audio.duration
-        cpu["transcript_old"] += t_old
-        cpu["transcript_new"] += t_new
-        if old.guessed:
-            with_guesses += 1
-            seconds["guessed"] += audio.duration
-            guessed_cpu["old"] += t_old
-            guessed_cpu["new"] += t_new
-        d, s, o = compare(new.phones, old.phones, inner_only=False)
-        diffs["transcript"] += d
-        words_same["transcript"][0] += s
-        words_same["transcript"][1] += o
-        words = [Word(w.word, round(w.start, 3), round(w.end, 3)) for w in old.words]
-        caller_old, c_old = timed(A.phones_for_words, audio, words, group_words=0)
-        cpu["caller_old"] += c_old
-        for g, (t, d, s, o) in caller_rows(audio, words, caller_old, GROUPS).items():
-            cpu[f"caller_groups_of_{g}"] = cpu.get(f"caller_groups_of_{g}", 0.0) + t
-            diffs.setdefault(f"caller_groups_of_{g}", []).extend(d)
-            words_same.setdefault(f"caller_groups_of_{g}", [0, 0])
-            words_same[f"caller_groups_of_{g}"][0] += s
-            words_same[f"caller_groups_of_{g}"][1] += o
-    audio, text = long_clip(data)
-    whole, t_align = timed(A.align, audio, text)
-    words = [Word(w.word, round(w.start, 3), round(w.end, 3)) for w in whole.words]
-    caller_old, c_old = timed(A.phones_for_words, audio, words, group_words=0)
-    long = {"audio_seconds": round(audio.duration, 1), "words": len(words),
-            "cpu_ms_per_audio_s": {"transcript_new": round(t_align / audio.duration * 1000, 2),
-                                   "caller_old": round(c_old / audio.duration * 1000, 2)},
-            "boundaries_ms": {}}  # fmt: skip
-    for g, (t, d, _s, _o) in caller_rows(audio, words, caller_old, GROUPS).items():
-        long["cpu_ms_per_audio_s"][f"caller_groups_of_{g}"] = round(t / audio.duration * 1000, 2)
-        long["boundaries_ms"][f"caller_groups_of_{g}"] = stats(d)
-    audio_s = seconds["all"]
-    per_s = {k: round(v / audio_s * 1000, 2) for k, v in cpu.items()}  # ms of CPU per audio second
+        pcm = A._pcm16(audio)
+        n_frames = len(pcm) // 160
+        words = [w.word for w in mine.words]
+        ref, t_ps = timed(ps.align, pcm.tobytes(), words)
+        band = A.BAND_FRAMES
+        A.BAND_FRAMES = 10**6
+        try:
+            unbanded, t_unbanded = timed(A.align, audio, transcript)
+        finally:
+            A.BAND_FRAMES = band
+        caller = [Word(w.word, round(w.start, 3), round(w.end, 3)) for w in mine.words]
+        caller_phones, t_caller = timed(A.phones_for_words, audio, caller)
+        seconds += audio.duration
+        cpu["pocketsphinx"] += t_ps
+        cpu["numpy"] += t_np
+        cpu["numpy_unbanded"] += t_unbanded
+        cpu["numpy_caller_words"] += t_caller
+        fit_own.append(mine.fit)
+        other = A.align(audio, data[(k + len(data) // 2) % len(data)][2])
+        fit_other.append(other.fit if other.fit is not None else _fit_in(other.message))
+        inside_words += [abs(a.start - b.start) * 1000 for a, b in zip(caller_phones, mine.phones, strict=False)
+                         if a.phone == b.phone and a.word_index == b.word_index]  # fmt: skip
+        if ref is None:
+            continue
+        compared += 1
+        ref_words = [w for w in ref if not w[0].startswith("<")]
+        want = sequence(ref)
+        for label, result in (("numpy", mine), ("numpy_unbanded", unbanded)):
+            for (_, start, frames, _), w in zip(ref_words, result.words, strict=False):
+                word_diffs[label] += [abs(start * 10 - w.start * 1000), abs((start + frames) * 10 - w.end * 1000)]
+            got = numpy_sequence(result, n_frames)
+            if [ph for ph, _ in got] == [ph for ph, _ in want]:
+                same[label] += 1
+                phone_diffs[label] += [abs(a - b) * 10.0 for (_, a), (_, b) in zip(got, want, strict=True)]
     report = {
-        "machine": machine(), "load_average": [round(x, 1) for x in os.getloadavg()],
-        "corpus_step": args.corpus_step, "clips": len(data), "aligned": aligned, "audio_seconds": round(audio_s, 1),
-        "cpu_ms_per_audio_s": per_s,
-        "with_guessed_words": {"clips": with_guesses, "audio_seconds": round(seconds["guessed"], 1),
-                               "cpu_ms_per_audio_s": {k: round(v / max(seconds["guessed"], 1e-9) * 1000, 2)
-                                                      for k, v in guessed_cpu.items()}},
-        "caller_group_words": A.CALLER_GROUP_WORDS, "caller_group_sizes": GROUPS, "long_clip": long,
-        "boundaries_ms": {k: stats(v) for k, v in diffs.items()},
-        "words_same_phones": {k: v[0] for k, v in words_same.items()},
-        "words_other_variant": {k: v[1] for k, v in words_same.items()},
-    }  # fmt: skip
+        "machine": machine(),
+        "clips": len(data),
+        "corpus_step": args.corpus_step,
+        "compared": compared,
+        "audio_seconds": round(seconds, 1),
+        "cpu_ms_per_audio_s": {k: round(1000 * v / seconds, 2) for k, v in cpu.items()},
+        "same_phones_and_pauses": same,
+        "phone_starts_ms": {k: stats(v) for k, v in phone_diffs.items()},
+        "word_edges_ms": {k: stats(v) for k, v in word_diffs.items()},
+        "caller_words_phone_starts_ms": stats(inside_words),
+        "fit": {
+            "threshold": A.MIN_FIT_PER_FRAME,
+            "own_transcript_min": round(float(np.min(fit_own)), 2),
+            "own_transcript_median": round(float(np.median(fit_own)), 2),
+            "other_transcript_max": round(float(np.nanmax(fit_other)), 2),
+            "other_transcript_median": round(float(np.nanmedian(fit_other)), 2),
+        },
+        "band_frames": A.BAND_FRAMES,
+    }
+    print(report)
     publish(args.write, TITLE, render(report), report, RESULTS)
     return 0
 
 
+def _fit_in(message: str) -> float:
+    """The fit a failed alignment's message reports, nan if it failed for another reason."""
+    if "fit " not in message:
+        return float("nan")
+    return float(message.split("fit ", 1)[1].split(" ", 1)[0])
+
+
 def render(r: dict) -> str:
-    c, b, g, lc = r["cpu_ms_per_audio_s"], r["boundaries_ms"], r["with_guessed_words"], r["long_clip"]
-    same, other = r["words_same_phones"], r["words_other_variant"]
+    c, p, w, s, f = (
+        r["cpu_ms_per_audio_s"],
+        r["phone_starts_ms"],
+        r["word_edges_ms"],
+        r["same_phones_and_pauses"],
+        r["fit"],
+    )
 
-    def bounds(x: dict) -> str:
-        return f"{x.get('p50')} / {x.get('p95')} / {x.get('max')}"
+    def b(x: dict) -> str:
+        return f"{x.get('p50')} / {x.get('p95')} / {x.get('max')}" if x.get("n") else "–"
 
+    n = r["compared"]
     lines = [
         f"## {TITLE}",
         "",
-        f"`alignment.align` (a transcript) and `alignment.phones_for_words` (caller word timestamps), the old way "
-        f"and the new, on the {r['aligned']} of {r['clips']} real clips that align ({r['audio_seconds']} s: "
-        f"../shared/speech and every {r['corpus_step']}th clip of ../shared/corpus), and on the LibriVox clips of "
-        f"../shared/speech end to end ({lc['audio_seconds']} s, {lc['words']} words). CPU: the thread's CPU time per "
-        "second of audio. Boundaries: new against old, over the words whose phones are the same in both; for caller "
-        "words only the boundaries inside words (the caller's word edges are kept). Transcript, old: a transcript "
-        "with guessed words is searched twice at word level; new: once. Caller words, old: the whole clip aligned "
-        f"at once; new: N words at a time, each group over its own span (the default N is {r['caller_group_words']})."
-        f" Machine: {r['machine']}. Command: `.venv/bin/python benchmarks/alignment_cost.py --write "
+        f"pocketsphinx's two-pass alignment (the aligner before, word search then phone/state search, `-topn 2`) "
+        f"against the numpy aligner that replaced it (`alignment.py`: the same acoustic model, one exact search), "
+        f"on {r['clips']} real clips ({r['audio_seconds']} s: ../shared/speech and every {r['corpus_step']}th clip of "
+        "../shared/corpus), each with its transcript. CPU: the thread's CPU time per second of audio, BLAS on one "
+        "thread. Boundaries against pocketsphinx's (ms, p50 / p95 / max): phone starts over the clips where both "
+        "chose the same phones and pauses, word edges over every clip. "
+        f"Machine: {r['machine']}. Command: `.venv/bin/python benchmarks/alignment_cost.py --write "
         f"docs/benchmarks.md`; {results_note(RESULTS)}.",
         "",
-        "| input | old CPU (ms per audio s) | new CPU (ms per audio s) | boundaries new vs old p50 / p95 / max (ms) "
-        "| words with the same phones / another variant |",
+        "| aligner | CPU (ms per audio s) | clips with the same phones and pauses | phone starts | word edges |",
         "|---|---:|---:|---:|---:|",
-        f"| transcript | {c['transcript_old']} | {c['transcript_new']} | {bounds(b['transcript'])} | "
-        f"{same['transcript']} / {other['transcript']} |",
-        f"| transcript, the {g['clips']} clips with guessed words | {g['cpu_ms_per_audio_s']['old']} | "
-        f"{g['cpu_ms_per_audio_s']['new']} | (in the row above) | |",
-    ]
-    for n in sorted(k for k in c if k.startswith("caller_groups_of_")):
-        size = n.rsplit("_", 1)[1]
-        lines.append(f"| caller word timestamps, groups of {size} | {c['caller_old']} | {c[n]} | {bounds(b[n])} | "
-                     f"{same[n]} / {other[n]} |")  # fmt: skip
-    for n in sorted(k for k in lc["cpu_ms_per_audio_s"] if k.startswith("caller_groups_of_")):
-        size = n.rsplit("_", 1)[1]
-        lines.append(f"| {lc['audio_seconds']} s clip, caller word timestamps, groups of {size} | "
-                     f"{lc['cpu_ms_per_audio_s']['caller_old']} | {lc['cpu_ms_per_audio_s'][n]} | "
-                     f"{bounds(lc['boundaries_ms'][n])} | |")  # fmt: skip
-    lines += [
+        f"| pocketsphinx, two passes | {c['pocketsphinx']} | – | – | – |",
+        f"| numpy, banded (as served) | {c['numpy']} | {s['numpy']} of {n} | {b(p['numpy'])} | {b(w['numpy'])} |",
+        f"| numpy, no band | {c['numpy_unbanded']} | {s['numpy_unbanded']} of {n} | {b(p['numpy_unbanded'])} | "
+        f"{b(w['numpy_unbanded'])} |",
+        f"| numpy, caller word timestamps (`phones_for_words`) | {c['numpy_caller_words']} | – | "
+        f"{b(r['caller_words_phone_starts_ms'])} (against the transcript's) | (the caller's, kept) |",
         "",
-        "Where the time goes: pocketsphinx scores the Gaussians of every phone its search holds active, frame by "
-        "frame, and that is most of each decode whatever the grammar; the phone/state pass keeps every phone it has "
-        "entered active to the end of the audio, so aligning a long clip at once costs more per second than aligning "
-        "it in groups. Each decode needs the word-level search before it (pocketsphinx builds the phone pass from "
-        "its result), so a transcript still takes two.",
+        f"Fit per frame (the mismatch check, threshold {f['threshold']}): own transcript min {f['own_transcript_min']}, "
+        f"median {f['own_transcript_median']}; another clip's transcript max {f['other_transcript_max']}, median "
+        f"{f['other_transcript_median']}.",
+        "",
+        "Where the time goes: pocketsphinx scores Gaussians frame by frame in scalar C, twice (its state pass needs "
+        "the word pass's result). The numpy aligner scores a whole utterance in matrix products, every third frame "
+        f"first to find roughly where each word is, then only the frames within {r['band_frames']} of that; its "
+        "front end (pocketsphinx's, noise removal included), the two searches and the scoring each take a few "
+        "milliseconds per audio second.",
         "",
     ]
     return "\n".join(lines)

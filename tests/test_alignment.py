@@ -1,4 +1,4 @@
-"""Forced alignment with pocketsphinx on the real speech clips in ../shared/speech."""
+"""Forced alignment on the real speech clips in ../shared/speech, held to pocketsphinx's own where they can be compared."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from speechmesh.alignment import Alignment, align, guess_pronunciation, phones_f
 from speechmesh.audio import Audio, audio_from_array, decode_audio
 from speechmesh.errors import InvalidTextError
 from speechmesh.text import normalise_transcript
-from speechmesh.words import Word
+from speechmesh.words import Phone, Word
 
 ARPABET = set(
     "AA AE AH AO AW AY B CH D DH EH ER EY F G HH IH IY JH K L M N NG OW OY P R S SH T TH UH UW V W Y Z ZH".split()
@@ -184,7 +184,7 @@ def test_audio_at_another_sample_rate_aligns_to_the_same_times(audio_by_file):
     assert max(abs(x.start - y.start) for x, y in zip(a.words, b.words, strict=True)) <= 0.03
 
 
-def test_each_thread_gets_its_own_decoder_and_the_same_answer(audio_by_file):
+def test_threads_aligning_at_once_get_the_same_answers(audio_by_file):
     rows = CLIPS[:4]
     serial = [align(audio_by_file[r["file"]], r["transcript"]).words for r in rows]
     results: dict[int, list[Word]] = {}
@@ -231,8 +231,8 @@ def test_phones_for_words_with_the_aligners_own_times_reproduces_its_phones(audi
     row = next(r for r in CLIPS if r["file"] == "cmusphinx_goforward.wav")
     audio = audio_by_file[row["file"]]
     aligned = align(audio, row["transcript"])
-    # Aligned all at once over the whole clip (group_words=0), the words get exactly the aligner's phones.
-    phones = phones_for_words(audio, aligned.words, group_words=0)
+    # Held to the aligner's own word spans, the words get exactly the aligner's phones.
+    phones = phones_for_words(audio, aligned.words)
     assert len(phones) == len(aligned.phones)
     for got, want in zip(phones, aligned.phones, strict=True):
         assert got.phone == want.phone and got.word_index == want.word_index
@@ -255,16 +255,16 @@ def _boundary_differences(got: list, want: list) -> tuple[np.ndarray, float]:
 
 
 @pytest.mark.parametrize("file", ["librivox_sense_sensibility_0870.wav", "librivox_sense_sensibility_0920.wav"])
-def test_phones_for_words_in_groups_keep_the_whole_clip_boundaries(file, audio_by_file):
-    """Words aligned a group at a time, each over its own span, get the phones of the whole-clip alignment
-    (the one ``align`` gives for the transcript), their boundaries within a frame or two."""
-    from speechmesh import alignment
-
+def test_phones_for_words_on_long_clips_keep_the_whole_clip_boundaries(file, audio_by_file):
+    """On clips of 40+ words, caller words (here: the aligner's, shifted 20 ms) get the phones of the whole-clip
+    alignment, their boundaries within a frame or two."""
     row = next(r for r in CLIPS if r["file"] == file)
-    audio = audio_by_file[file]
+    audio = audio_by_file[row["file"]]
     aligned = align(audio, row["transcript"])
-    assert len(aligned.words) > alignment.CALLER_GROUP_WORDS  # more than one group
-    diff, same = _boundary_differences(phones_for_words(audio, aligned.words), aligned.phones)
+    assert len(aligned.words) > 16
+    shifted = [Word(w.word, round(w.start + 0.02, 3), round(w.end + 0.02, 3)) for w in aligned.words]
+    got = [Phone(p.phone, p.start - 0.02, p.end - 0.02, p.word_index) for p in phones_for_words(audio, shifted)]
+    diff, same = _boundary_differences(got, aligned.phones)
     assert same >= 0.8
     assert np.percentile(diff, 95) <= 0.0201 and np.median(diff) <= 0.0051, sorted(diff)[-5:]
 
@@ -291,19 +291,16 @@ def test_phones_for_words_tile_each_callers_word_in_order(audio_by_file):
     assert dashwud[:2] == ["D", "AE"] and dashwud[-1] == "D"
 
 
-def test_a_guessed_word_aligns_the_same_with_one_word_search_as_with_two(audio_by_file, monkeypatch):
-    """With a guessed word the grammar that may skip it is the alignment's word search too: reusing it gives
-    the phones that searching again gives."""
-    from speechmesh import alignment
-
+def test_a_guessed_word_that_was_said_is_aligned_where_the_dictionary_word_is(audio_by_file):
+    """A misspelt word gets a guessed pronunciation and lands where its dictionary spelling does."""
     row = next(r for r in CLIPS if "dashwood" in r["transcript"])
-    audio, text = audio_by_file[row["file"]], row["transcript"].replace("dashwood", "dashwud")
-    once = align(audio, text)
-    monkeypatch.setattr(alignment, "REUSE_WORD_SEARCH", False)
-    twice = align(audio, text)
-    assert once.ok and once.guessed == ["dashwud"] and once.words == twice.words
-    diff, same = _boundary_differences(once.phones, twice.phones)
-    assert same >= 0.9 and np.percentile(diff, 95) <= 0.0101
+    audio = audio_by_file[row["file"]]
+    known, guessed = align(audio, row["transcript"]), align(audio, row["transcript"].replace("dashwood", "dashwud"))
+    assert guessed.ok and guessed.guessed == ["dashwud"]
+    k = [w.word for w in known.words].index("dashwood")
+    assert [w.word for w in guessed.words][k] == "dashwud"
+    assert abs(guessed.words[k].start - known.words[k].start) <= 0.03
+    assert abs(guessed.words[k].end - known.words[k].end) <= 0.03
 
 
 def test_phones_for_words_falls_back_to_dictionary_phones_when_alignment_fails():
@@ -347,13 +344,49 @@ def test_results_do_not_depend_on_what_was_aligned_before(audio_by_file):
     assert after.words == before.words and after.phones == before.phones
 
 
-def test_the_guessed_word_dictionary_stays_bounded(audio_by_file, monkeypatch):
-    from speechmesh import alignment
+# ---------------------------------------------------------------- against pocketsphinx's own aligner
 
-    monkeypatch.setattr(alignment, "_MAX_ADDED_WORDS", 4)
-    row = next(r for r in CLIPS if "dashwood" in r["transcript"])
-    first = align(audio_by_file[row["file"]], row["transcript"].replace("dashwood", "dashwud"))
-    second = align(audio_by_file["cmusphinx_goforward.wav"], "go forwurd ten meters")
-    assert first.ok and first.guessed == ["dashwud"]
-    assert second.ok and second.guessed == ["forwurd"]
-    assert len(alignment._decoders().added) <= 4
+
+def _pocketsphinx_alignment(audio: Audio, words: list[str]) -> list[tuple[str, int, int, list[tuple[str, int]]]]:
+    """pocketsphinx's two-pass alignment (word search, then phones and states): the aligner this one replaced,
+    on the same acoustic model. (word, start frame, frames, [(phone, start frame)]), pauses left out."""
+    import pocketsphinx
+
+    from speechmesh.alignment import _pcm16
+
+    pocketsphinx.set_loglevel("FATAL")
+    dec = pocketsphinx.Decoder(lm=None, bestpath=False, loglevel="FATAL", topn=2)
+    pcm = _pcm16(audio).tobytes()
+    dec.set_align_text(" ".join(words))
+    for second in (False, True):
+        if second:
+            dec.set_alignment()
+        dec.start_utt()
+        dec.process_raw(pcm, full_utt=True)
+        dec.end_utt()
+    alignment = dec.get_alignment()  # its entries live as long as it does
+    return [
+        (w.name, int(w.start), int(w.duration), [(p.name, int(p.start)) for p in w])
+        for w in alignment
+        if not w.name.startswith("<")
+    ]
+
+
+def test_boundaries_stay_within_a_frame_of_pocketsphinxs_two_pass_alignment(audio_by_file):
+    word_diffs, phone_diffs, same = [], [], 0
+    for row in CLIPS:
+        audio = audio_by_file[row["file"]]
+        mine = align(audio, row["transcript"])
+        ref = _pocketsphinx_alignment(audio, [w.word for w in mine.words])
+        assert len(ref) == len(mine.words)
+        for (_, start, frames, _), w in zip(ref, mine.words, strict=True):
+            word_diffs += [abs(start * 0.01 - w.start), abs((start + frames) * 0.01 - w.end)]
+        ref_phones = [p for *_, ps in ref for p in ps]
+        if [p for p, _ in ref_phones] == [p.phone for p in mine.phones]:
+            same += 1
+            phone_diffs += [abs(a * 0.01 - p.start) for (_, a), p in zip(ref_phones, mine.phones, strict=True)]
+    # Most clips get the very phones pocketsphinx chose (a clip may take another pronunciation of a word), their
+    # boundaries within one 10 ms frame at the 95th percentile; word edges agree as closely.
+    assert same >= 5
+    assert np.percentile(phone_diffs, 95) <= 0.0101
+    assert np.median(word_diffs) <= 0.0051 and np.percentile(word_diffs, 90) <= 0.0301

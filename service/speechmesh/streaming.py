@@ -343,17 +343,14 @@ class WordTrack:
 
 def dictionary_phones(words: Sequence[Word]) -> list[Phone]:
     """Phones for timed words without aligning audio: each word's pronunciation spread over its span."""
-    from .alignment import _decoders, _spread, guess_pronunciation
+    from .alignment import _spread, word_phones
     from .text import normalise_transcript
 
-    dec = _decoders()
-    phones: list[Phone] = []
-    for i, w in enumerate(words):
-        pron = []
-        for tok in normalise_transcript(w.word):
-            pron += dec.pronunciation(tok) or guess_pronunciation(tok, dec.pronunciation) or []
-        phones += _spread(pron, w, i)
-    return phones
+    return [
+        p
+        for i, w in enumerate(words)
+        for p in _spread([x for t in normalise_transcript(w.word) for x in word_phones(t)], w, i)
+    ]
 
 
 # --- the stream ------------------------------------------------------------------------------------------------

@@ -3,9 +3,9 @@
 A request goes through the pipeline's three stages:
 
 1. ``prepare`` (decode, mel, alignment or recognition, word vectors) on one of ``workers`` preprocessing workers,
-   processes by default: pocketsphinx holds the GIL for the whole of an alignment, so threads would neither run
-   two alignments at once nor leave the event loop free meanwhile. Procedural requests also run their backend
-   there; they have nothing to batch.
+   processes by default: preparation is mostly numpy and Python (alignment, the text model's tokens), and in
+   threads the interpreter's lock would keep two preparations from running at once and stall the event loop
+   meanwhile. Procedural requests also run their backend there; they have nothing to batch.
 2. the model, on ``inference_workers`` threads, each with its own ONNX Runtime session: a dynamic batcher takes
    the prepared requests that are waiting, up to ``max_batch_size`` and at most ``max_batch_wait`` seconds after
    the oldest arrived, groups those of similar length (``pick_batch``) and runs them as one padded batch (the
@@ -264,7 +264,7 @@ def start_forkserver(threads: int) -> None:
     """Start this process's forkserver (once; later calls return at once) with BLAS and OpenMP held to ``threads``
     from their first load: a library a worker loads only on some request is beyond threadpoolctl's reach at
     start-up. ``speechmesh serve`` calls it before it imports the web stack, so that the forkserver's preload
-    (seconds: the text model, pocketsphinx) runs beside those imports rather than after them."""
+    (seconds: the text model, the acoustic model) runs beside those imports rather than after them."""
     from multiprocessing import forkserver
 
     multiprocessing.get_context("forkserver").set_forkserver_preload(FORKSERVER_PRELOAD)

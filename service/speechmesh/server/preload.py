@@ -1,6 +1,6 @@
 """Imported once by the forkserver that preprocessing processes fork from: it warms what every worker needs.
 
-The bundled text model, a first mel (numpy's FFT), pocketsphinx's decoders, the VADER lexicon (emotion=auto reads the
+The bundled text model, a first mel (numpy's FFT), the aligner's acoustic model and pronouncing dictionary, the VADER lexicon (emotion=auto reads the
 words with it) and the default head are loaded here, before any worker exists, so each forked worker starts warm in a
 fraction of a second and shares those pages copy-on-write instead of loading its own copy. BLAS (and torch, when it is loaded) is held to one thread first: a
 process that forks must not have started a thread pool. Nothing here may raise (it would stop the forkserver); a failure

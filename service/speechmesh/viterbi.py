@@ -1,0 +1,92 @@
+"""Exact Viterbi search over a small HMM state graph: the best state for every frame.
+
+A graph is a list of emitting states and the weighted edges between them (self-loops included). The search is
+vectorised over states and loops over frames, so it costs a few microseconds per frame for the few hundred
+states a sentence's phones make; nothing is pruned, so the path found is the best one the graph allows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class StateGraph:
+    """States 0..n-1, each emitting one column of a score matrix; edges sorted by destination."""
+
+    column: np.ndarray  # (n,) which score column each state emits
+    src: np.ndarray  # (e,) edge sources
+    dst: np.ndarray  # (e,) edge destinations, non-decreasing; every state has at least one incoming edge
+    logp: np.ndarray  # (e,) edge log-probabilities
+    start: np.ndarray  # (n,) log-probability of starting in each state (-inf: cannot start there)
+    end: np.ndarray  # (n,) log-probability of ending in each state (-inf: cannot end there)
+
+    @classmethod
+    def build(
+        cls,
+        column: list[int],
+        edges: list[tuple[int, int, float]],
+        start: dict[int, float],
+        end: dict[int, float],
+    ) -> StateGraph:
+        n = len(column)
+        e = np.array(sorted(edges, key=lambda x: (x[1], x[0])), dtype=np.float64).reshape(-1, 3)
+        src, dst = e[:, 0].astype(np.int64), e[:, 1].astype(np.int64)
+        if n and (len(np.unique(dst)) != n):
+            raise ValueError("every state needs an incoming edge (a self-loop will do)")
+        s = np.full(n, -np.inf)
+        s[list(start)] = list(start.values())
+        f = np.full(n, -np.inf)
+        f[list(end)] = list(end.values())
+        return cls(np.asarray(column, dtype=np.int64), src, dst, e[:, 2].copy(), s, f)
+
+    @property
+    def n_states(self) -> int:
+        return len(self.column)
+
+
+def viterbi(graph: StateGraph, emit: np.ndarray, active: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """(frames,) best state sequence and its total log score.
+
+    ``emit``: (frames, states) score of each state at each frame (``scores[:, graph.column]``).
+    ``active``: optional (frames, 2) [first, last+1) range of the states a path may be in at each frame (a band
+    around an earlier estimate); the others are not computed. Raises ValueError when no path fits (fewer frames
+    than the shortest path through the graph, or none inside the band).
+    """
+    n_frames = len(emit)
+    first = np.flatnonzero(np.r_[True, graph.dst[1:] != graph.dst[:-1]])  # each state's first incoming edge
+    first_edge = np.r_[first, len(graph.dst)]
+    delta = np.full((n_frames, graph.n_states), -np.inf)
+    if active is None:
+        active = np.tile([0, graph.n_states], (n_frames, 1))
+    ranges = active.tolist()  # plain ints: this loop runs once per frame
+    edge_at = first_edge.tolist()
+    src, logp = graph.src, graph.logp
+    lo, hi = ranges[0]
+    delta[0, lo:hi] = graph.start[lo:hi] + emit[0, lo:hi]
+    for t in range(1, n_frames):
+        lo, hi = ranges[t]
+        if hi <= lo:
+            continue
+        a, b = edge_at[lo], edge_at[hi]
+        candidates = delta[t - 1][src[a:b]]
+        candidates += logp[a:b]
+        row = delta[t, lo:hi]
+        np.maximum.reduceat(candidates, first[lo:hi] - a, out=row)
+        row += emit[t, lo:hi]
+    final = delta[-1] + graph.end
+    state = int(np.argmax(final))
+    total = float(final[state])
+    if not np.isfinite(total):
+        raise ValueError("no path through the graph fits the frames")
+    path = np.empty(n_frames, dtype=np.int64)
+    path[-1] = state
+    last = np.r_[first[1:], len(graph.dst)]
+    for t in range(n_frames - 1, 0, -1):
+        a, b = first[state], last[state]
+        srcs = graph.src[a:b]
+        state = int(srcs[np.argmax(delta[t - 1][srcs] + graph.logp[a:b])])
+        path[t - 1] = state
+    return path, total
