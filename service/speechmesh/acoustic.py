@@ -371,37 +371,47 @@ class AcousticModel:
         x = feats.reshape(n, self.n_streams, self.dims).astype(np.float32)
         stats = np.concatenate([x**2, x, np.ones((n, self.n_streams, 1), np.float32)], axis=-1)  # (T, s, 2·dims+1)
         codebook_of = self.senone_codebook[senones]
-        out = np.full((n, len(senones)), -np.inf)
         books = np.unique(codebook_of)
         if frames is None:  # every frame of every codebook: one product per stream, all codebooks at once
             which = np.searchsorted(books, codebook_of)  # each senone's codebook among ``books``
-            total = np.zeros((n, len(senones)))
+            total = np.zeros((n, len(senones)), dtype=np.float32)
             for s in range(self.n_streams):
                 g = stats[:, s] @ self._scorer[s][:, books].reshape(stats.shape[-1], -1)  # (T, books·k)
                 total += self._mixtures(g.reshape(n, len(books), self.n_densities), s, which, senones, topn)
             return total
-        for cb in books:
-            cols = np.flatnonzero(codebook_of == cb)
-            rows = np.flatnonzero(frames[:, cols].any(axis=1))
+        # codebook by codebook, on the frames its wanted senones need; columns grouped by codebook meanwhile
+        order = np.argsort(codebook_of, kind="stable")
+        bounds = np.searchsorted(codebook_of[order], books, side="left").tolist() + [len(order)]
+        books_of_columns = np.zeros((len(senones), len(books)), dtype=np.float32)
+        books_of_columns[np.arange(len(senones)), np.searchsorted(books, codebook_of)] = 1.0
+        needed = (frames.astype(np.float32) @ books_of_columns) > 0  # (T, books)
+        grouped = np.full((n, len(senones)), -np.inf, dtype=np.float32)
+        for i, cb in enumerate(books.tolist()):
+            rows = np.flatnonzero(needed[:, i])
             if not len(rows):
                 continue
-            total = np.zeros((len(rows), len(cols)))
+            a, b = bounds[i], bounds[i + 1]
+            wanted = senones[order[a:b]]
+            total = np.zeros((len(rows), b - a), dtype=np.float32)
             for s in range(self.n_streams):
                 g = stats[rows, s] @ self._scorer[s][:, cb]  # (rows, k)
-                total += self._mixture(g, s, senones[cols], topn)
-            out[rows[:, None], cols[None, :]] = total
+                total += self._mixture(g, self.log_mixw[s][:, wanted], topn)
+            grouped[rows, a:b] = total
+        out = np.empty_like(grouped)
+        out[:, order] = grouped
         return out
 
-    def _mixture(self, g: np.ndarray, stream: int, senones: np.ndarray, topn: int) -> np.ndarray:
-        """``_mixtures`` for one codebook's (rows, k) log-densities ``g``."""
+    @staticmethod
+    def _mixture(g: np.ndarray, log_w: np.ndarray, topn: int) -> np.ndarray:
+        """``_mixtures`` for one codebook: (rows, k) log-densities ``g``, (k, senones) log weights ``log_w``."""
         rows = np.arange(len(g))
-        log_w = self.log_mixw[stream]
         total = None
-        for _ in range(topn):
+        for k in range(topn):
             best = np.argmax(g, axis=1)
-            term = g[rows, best][:, None] + log_w[best[:, None], senones[None, :]]
+            term = g[rows, best][:, None] + np.take(log_w, best, axis=0)
             total = term if total is None else np.logaddexp(total, term)
-            g[rows, best] = -np.inf
+            if k + 1 < topn:
+                g[rows, best] = -np.inf
         return total
 
     def _mixtures(self, g: np.ndarray, stream: int, which: np.ndarray, senones: np.ndarray, topn: int) -> np.ndarray:
@@ -410,12 +420,13 @@ class AcousticModel:
         found is struck out before the next is looked for)."""
         log_w = self.log_mixw[stream]
         total = None
-        for _ in range(topn):
+        for k in range(topn):
             best = np.argmax(g, axis=2)  # (rows, books)
             top = np.take_along_axis(g, best[:, :, None], axis=2)[:, :, 0]
             term = top[:, which] + log_w[best[:, which], senones[None, :]]
             total = term if total is None else np.logaddexp(total, term)
-            np.put_along_axis(g, best[:, :, None], -np.inf, axis=2)
+            if k + 1 < topn:
+                np.put_along_axis(g, best[:, :, None], -np.inf, axis=2)
         return total
 
 

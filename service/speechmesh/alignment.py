@@ -251,6 +251,7 @@ def _coarse_stage(
     reference = model.ci_senones()
     scores = model.senone_scores(frames, np.concatenate([coarse.senones, reference]), topn=1)
     emit = scores[:, : len(coarse.senones)][:, coarse.phone_columns].max(axis=2)  # (coarse frames, states)
+    # the coarse graph's states emit columns 0..n-1 of ``emit``
     best_ci = scores[:, len(coarse.senones) :].max(axis=1)
     path, _ = viterbi(coarse.graph, emit)
     gap = emit[np.arange(len(path)), path] - best_ci
@@ -260,10 +261,13 @@ def _coarse_stage(
 
 
 def _windows_from_path(slot_path: np.ndarray, slots: list[graphs.Slot], n_frames: int, step: int) -> np.ndarray:
-    """(slots, 2) frame ranges from a path sampled every ``step`` frames: a word its span on the path widened by
-    ``BAND_FRAMES`` (a word the path passed by: the point where it would have been, likewise widened); a pause
-    everything from the word before it to the word after it, as a coarse path may have folded a pause into a
-    neighbouring word."""
+    """(slots, 2) frame ranges from a path sampled every ``step`` frames.
+
+    A word gets its span on the path widened by ``BAND_FRAMES`` (a word the path passed by: the point where it
+    would have been, likewise widened). Where the path pauses between two words, each of them may also take the
+    other's span: a coarse path can put a short word on the wrong side of a pause. A pause gets everything from
+    the word before it to the word after it.
+    """
     n_slots = len(slots)
     spans = np.empty((n_slots, 2), dtype=np.int64)
     next_start = n_frames
@@ -275,6 +279,11 @@ def _windows_from_path(slot_path: np.ndarray, slots: list[graphs.Slot], n_frames
         else:
             spans[slot] = (next_start, next_start)
     windows = np.stack([spans[:, 0] - BAND_FRAMES, spans[:, 1] + BAND_FRAMES], axis=1)
+    for slot in range(1, n_slots - 1):
+        if slots[slot].is_pause and spans[slot, 1] > spans[slot, 0]:  # a pause the path took, between two words
+            before, after = slot - 1, slot + 1
+            windows[before, 1] = max(windows[before, 1], spans[after, 1] + BAND_FRAMES)
+            windows[after, 0] = min(windows[after, 0], spans[before, 0] - BAND_FRAMES)
     for slot in range(n_slots):
         if slots[slot].is_pause:
             windows[slot, 0] = windows[slot - 1, 0] if slot > 0 else 0
@@ -316,14 +325,14 @@ def _exact_stage(
         slot_frames = np.zeros((n, len(windows)), dtype=bool)
         for k, (a, b) in enumerate(windows):
             slot_frames[a:b, k] = True
-    state_frames = slot_frames[:, g.slot_of_state]  # (T, S)
     uses = np.zeros((slot_frames.shape[1], len(g.senones)), dtype=np.float32)  # which slots use each column
     uses[g.slot_of_state, g.graph.column] = 1.0
     wanted = (slot_frames.astype(np.float32) @ uses) > 0  # (T, columns): the frames each column is needed at
     scores = model.senone_scores(feats, g.senones, frames=wanted, topn=2)
-    emit = np.where(state_frames, scores[:, g.graph.column], -np.inf)
+    # A state may use the frames its slot's window holds, and those of a column's other slots that lie within the
+    # range of states active at the frame: a little looser than the band, never tighter.
     try:
-        path, _ = viterbi(g.graph, emit, active=_state_ranges(slot_frames, g.slot_of_state))
+        path, _ = viterbi(g.graph, scores, active=_state_ranges(slot_frames, g.slot_of_state))
     except ValueError:
         return None
     return path

@@ -65,7 +65,7 @@ class CoarseGraph:
     """One state per phone HMM, for a first look at every third frame: it emits the best of its phone's three
     states' scores (so it matches the phone's start, middle and end alike)."""
 
-    graph: StateGraph  # its columns are unused: emissions come from ``phone_columns``
+    graph: StateGraph  # state k emits column k of the per-phone scores built from ``phone_columns``
     senones: np.ndarray  # (columns,) the senones to score
     phone_columns: np.ndarray  # (states, 3) the columns of each phone's three states
     is_pause: np.ndarray  # (states,) bool

@@ -47,46 +47,50 @@ class StateGraph:
         return len(self.column)
 
 
-def viterbi(graph: StateGraph, emit: np.ndarray, active: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+def viterbi(graph: StateGraph, scores: np.ndarray, active: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """(frames,) best state sequence and its total log score.
 
-    ``emit``: (frames, states) score of each state at each frame (``scores[:, graph.column]``).
+    ``scores``: (frames, columns), state s emitting column ``graph.column[s]`` (-inf: not at that frame).
     ``active``: optional (frames, 2) [first, last+1) range of the states a path may be in at each frame (a band
     around an earlier estimate); the others are not computed. Raises ValueError when no path fits (fewer frames
     than the shortest path through the graph, or none inside the band).
     """
-    n_frames = len(emit)
+    n_frames = len(scores)
     first = np.flatnonzero(np.r_[True, graph.dst[1:] != graph.dst[:-1]])  # each state's first incoming edge
-    first_edge = np.r_[first, len(graph.dst)]
+    edge_at = np.r_[first, len(graph.dst)].tolist()
     delta = np.full((n_frames, graph.n_states), -np.inf)
     if active is None:
         active = np.tile([0, graph.n_states], (n_frames, 1))
-    ranges = active.tolist()  # plain ints: this loop runs once per frame
-    edge_at = first_edge.tolist()
-    src, logp = graph.src, graph.logp
+    ranges = active.tolist()  # plain ints: this loop runs once per frame, and bands change slowly
+    blocks: dict[tuple[int, int], tuple] = {}  # (lo, hi) -> the edges into those states, ready to use
     lo, hi = ranges[0]
-    delta[0, lo:hi] = graph.start[lo:hi] + emit[0, lo:hi]
+    delta[0, lo:hi] = graph.start[lo:hi] + scores[0][graph.column[lo:hi]]
     for t in range(1, n_frames):
         lo, hi = ranges[t]
         if hi <= lo:
             continue
-        a, b = edge_at[lo], edge_at[hi]
-        candidates = delta[t - 1][src[a:b]]
-        candidates += logp[a:b]
+        block = blocks.get((lo, hi))
+        if block is None:
+            a, b = edge_at[lo], edge_at[hi]
+            block = blocks[(lo, hi)] = (graph.src[a:b], graph.logp[a:b], first[lo:hi] - a, graph.column[lo:hi])
+        src, logp, starts, column = block
+        candidates = delta[t - 1][src]
+        candidates += logp
         row = delta[t, lo:hi]
-        np.maximum.reduceat(candidates, first[lo:hi] - a, out=row)
-        row += emit[t, lo:hi]
+        np.maximum.reduceat(candidates, starts, out=row)
+        row += scores[t][column]
     final = delta[-1] + graph.end
     state = int(np.argmax(final))
     total = float(final[state])
     if not np.isfinite(total):
         raise ValueError("no path through the graph fits the frames")
-    path = np.empty(n_frames, dtype=np.int64)
-    path[-1] = state
-    last = np.r_[first[1:], len(graph.dst)]
+    # Back through the frames with plain floats: each state has only a few incoming edges.
+    incoming = [[] for _ in range(graph.n_states)]
+    for a, b, p in zip(graph.src.tolist(), graph.dst.tolist(), graph.logp.tolist(), strict=True):
+        incoming[b].append((a, p))
+    path = [state] * n_frames
     for t in range(n_frames - 1, 0, -1):
-        a, b = first[state], last[state]
-        srcs = graph.src[a:b]
-        state = int(srcs[np.argmax(delta[t - 1][srcs] + graph.logp[a:b])])
+        prev = delta[t - 1]
+        state = max(incoming[state], key=lambda edge: prev[edge[0]] + edge[1])[0]
         path[t - 1] = state
-    return path, total
+    return np.asarray(path, dtype=np.int64), total
