@@ -86,29 +86,37 @@ def n_frames(n_samples: int) -> int:
     return 1 if n_samples < FRAME_LENGTH else (n_samples - FRAME_LENGTH) // FRAME_SHIFT + 2
 
 
+def _first_order(x: np.ndarray, keep: np.ndarray | float, start: np.ndarray) -> np.ndarray:
+    """(frames, bands) y[t] = keep[t]·y[t-1] + (1 - keep[t])·x[t], y[-1] = ``start``, for all frames at once: a
+    cumulative product and sum, in blocks short enough that the product stays far from underflow."""
+    keep = np.broadcast_to(keep, x.shape)
+    y = np.empty_like(x)
+    prev = start
+    for s in range(0, len(x), _TRACK_BLOCK):
+        k = keep[s : s + _TRACK_BLOCK]
+        gain = np.cumprod(k, axis=0)
+        y[s : s + _TRACK_BLOCK] = gain * (prev + np.cumsum((1.0 - k) * x[s : s + _TRACK_BLOCK] / gain, axis=0))
+        prev = y[min(s + _TRACK_BLOCK, len(x)) - 1]
+    return y
+
+
 def _track(x: np.ndarray, start: np.ndarray, rise: float = 0.005, fall: float = 0.5) -> np.ndarray:
     """(frames, bands) asymmetric tracker: y[t] = y[t-1] + r·(x[t] - y[t-1]), r = ``rise`` where x[t] >= y[t-1]
     and ``fall`` below; y[-1] = ``start``. The minimum-following noise and floor estimates of ``_suppress_noise``.
 
-    Solved for all frames at once: for a given rise/fall pattern the recursion is linear (a cumulative product
-    and sum, in blocks short enough that the product cannot underflow), and the pattern is recomputed from the
+    For a given rise/fall pattern the recursion is linear (``_first_order``); the pattern is recomputed from the
     solution until it no longer changes, which then makes the solution exact. Speech settles in about a dozen
-    rounds; should a signal not, the frame-by-frame recursion finishes the job.
+    rounds, each re-solving only from the first frame whose pattern changed; should a signal not settle, the
+    frame-by-frame recursion finishes the job.
     """
-    n = len(x)
     up = np.ones(x.shape, dtype=bool)
     up[0] = x[0] >= start
     y = np.empty_like(x)
     exact = 0  # frames before this are solved with their final pattern
     for _ in range(_TRACK_ROUNDS):
-        keep = np.where(up, 1.0 - rise, 1.0 - fall)
         first = exact - exact % _TRACK_BLOCK
-        prev = start if first == 0 else y[first - 1]
-        for s in range(first, n, _TRACK_BLOCK):
-            k = keep[s : s + _TRACK_BLOCK]
-            gain = np.cumprod(k, axis=0)
-            y[s : s + _TRACK_BLOCK] = gain * (prev + np.cumsum((1.0 - k) * x[s : s + _TRACK_BLOCK] / gain, axis=0))
-            prev = y[min(s + _TRACK_BLOCK, n) - 1]
+        keep = np.where(up[first:], 1.0 - rise, 1.0 - fall)
+        y[first:] = _first_order(x[first:], keep, start if first == 0 else y[first - 1])
         pattern = x[1:] >= y[:-1]
         changed = np.flatnonzero((pattern != up[1:]).any(axis=1))
         if not len(changed):
@@ -116,7 +124,7 @@ def _track(x: np.ndarray, start: np.ndarray, rise: float = 0.005, fall: float = 
         exact = int(changed[0]) + 1
         up[1:] = pattern
     prev = start
-    for t in range(n):
+    for t in range(len(x)):
         prev = np.where(x[t] >= prev, prev + rise * (x[t] - prev), prev + fall * (x[t] - prev))
         y[t] = prev
     return y
@@ -141,6 +149,16 @@ def _decaying_max(x: np.ndarray, decay: float) -> np.ndarray:
     return y
 
 
+def _band_average(x: np.ndarray, width: int = 9) -> np.ndarray:
+    """Each band's mean over the ``width`` bands centred on it (fewer at the edges)."""
+    half = width // 2
+    padded = np.pad(np.cumsum(x, axis=1), ((0, 0), (half + 1, half)), mode="edge")
+    padded[:, : half + 1] = 0.0
+    sums = padded[:, width:] - padded[:, :-width]
+    count = np.convolve(np.ones(x.shape[1]), np.ones(width), mode="same")
+    return sums / count
+
+
 def _suppress_noise(power: np.ndarray) -> np.ndarray:
     """pocketsphinx's ``-remove_noise`` (the model was trained on it), on (frames, bands) mel power.
 
@@ -149,21 +167,14 @@ def _suppress_noise(power: np.ndarray) -> np.ndarray:
     decaying peak (0.85 per frame); the frame is scaled by the gain signal/power (within 1/20..20), averaged
     over 9 neighbouring bands.
     """
-    from scipy.signal import lfilter
-
-    smooth = lfilter([0.3], [1.0, -0.7], power, axis=0, zi=0.7 * power[:1])[0]
+    smooth = _first_order(power, 0.7, power[0])
     noise = _track(smooth, power[0] / 20.0)
     signal = np.maximum(smooth - noise, 1.0)
     floor = _track(signal, power[0] / 20.0)
     peak = np.vstack([np.zeros((1, power.shape[1])), _decaying_max(signal, 0.85)[:-1]]) * 0.85  # before frame t
     masked = np.maximum(np.where(signal < 0.85 * peak, 0.2 * peak, signal), floor)
     gains = np.maximum(np.where(masked < 20.0 * smooth, masked / smooth, 20.0), 1.0 / 20.0)
-    bands = power.shape[1]
-    kernel = np.ones(9)
-    count = np.convolve(np.ones(bands), kernel, mode="same")
-    from scipy.ndimage import convolve1d
-
-    return power * convolve1d(gains, kernel, axis=1, mode="constant") / count
+    return power * _band_average(gains)
 
 
 def mfcc(samples: np.ndarray, *, remove_noise: bool = True) -> np.ndarray:

@@ -8,21 +8,22 @@ them (``alignment_graph.py``), scored with pocketsphinx's US-English acoustic mo
 every phone's and state's frames, where pocketsphinx needed a word pass and then a state pass.
 
 Most frames cannot hold most words, so the search runs in two stages: a coarse one at every third frame with
-one state per phone and each codebook's best Gaussian, which finds roughly where each word lies, then the
-exact one (three states per phone, each mixture's top two Gaussians as pocketsphinx scores them), whose
-states may only use frames within ``BAND_FRAMES`` of where the coarse stage put their word. Only those frames
-of each senone are scored. Should the band leave no path, the exact stage runs unbanded.
+one state per phone (the best of its three states' scores, each codebook's best Gaussian), which finds roughly
+where each word lies, then the exact one (three states per phone, each mixture's top two Gaussians as
+pocketsphinx scores them), whose states may only use frames within ``BAND_FRAMES`` of where the coarse stage put
+their word (and across a pause next to it). Only those frames of each senone are scored. Should the exact path
+run into the band, or find none inside it, the exact stage runs again unbanded.
 
 A word with a guessed pronunciation may not have been spoken at all (or not like that): the chain lets the
 search pass it by, and such words are left out and reported in ``unaligned`` rather than forced in, where they
 would pull their neighbours' times off.
 
-Caller word timestamps (``phones_for_words``) need no coarse stage: each word's states may only use the
-caller's span of that word (widened by ``CALLER_SLACK_FRAMES``), the phones found are then fitted into the
-caller's words, whose times are kept.
+Caller word timestamps (``phones_for_words``) are the band: each word's states may only use the caller's span
+of that word (widened by ``CALLER_SLACK_FRAMES``); the phones found are then fitted into the caller's words,
+whose times are kept.
 
-A forced aligner always finds *some* path, so the result is checked: the per-frame acoustic score of the path
-is compared with that of the best context-independent phone state at each frame (a goodness-of-pronunciation
+A forced aligner always finds *some* path, so the result is checked: the per-frame acoustic score of the coarse
+path is compared with that of the best context-independent phone state at each frame (a goodness-of-pronunciation
 measure that does not depend on the recording level or noise floor). Text that does not match the audio, and
 silence, give ``ok=False`` with a message rather than an exception, so callers can go on audio-only.
 
@@ -51,9 +52,9 @@ COARSE_STEP = 3  # the coarse stage scores every third frame
 # stage misplaced by a syllable (benchmarks/alignment_cost.py compares banded with unbanded results).
 BAND_FRAMES = 15
 CALLER_SLACK_FRAMES = 3  # caller word spans are widened by 30 ms each side: their edges are rarely exact
-# Mean per-frame gap (natural log) between the path and the best context-independent state below which the
-# transcript is taken not to match the audio. Matching speech, clean or noisy, scores about ... ; unrelated text
-# ... and lower (benchmarks/alignment_cost.py).
+# Mean per-frame gap (natural log) between the coarse path and the best context-independent phone state below which
+# the transcript is taken not to match the audio. On real clips their own transcripts score -2.5 and higher (median
+# -0.7), another clip's -4.9 and lower (median -6.9) (benchmarks/alignment_cost.py); silence and noise lower still.
 MIN_FIT_PER_FRAME = -4.5
 
 
@@ -67,7 +68,7 @@ class Alignment:
     ok: bool = True  # False: nothing usable was aligned; ``message`` says why
     message: str = ""
     guessed: list[str] = field(default_factory=list)  # aligned with a guessed pronunciation (not in the dictionary)
-    fit: float | None = None  # mean per-frame score gap to the best free phone sequence; see MIN_FIT_PER_FRAME
+    fit: float | None = None  # mean per-frame score gap to the best free phone state; see MIN_FIT_PER_FRAME
 
 
 # ---------------------------------------------------------------- public API
