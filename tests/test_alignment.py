@@ -390,3 +390,23 @@ def test_boundaries_stay_within_a_frame_of_pocketsphinxs_two_pass_alignment(audi
     assert same >= 5
     assert np.percentile(phone_diffs, 95) <= 0.0101
     assert np.median(word_diffs) <= 0.0051 and np.percentile(word_diffs, 90) <= 0.0301
+
+
+def test_phones_for_words_on_audio_too_short_for_its_words_spreads_them_instead_of_failing():
+    audio = audio_from_array(np.random.default_rng(4).normal(0, 0.05, 1600).astype(np.float32), 16000)
+    words = [Word("hello", 0.0, 0.05), Word("wonderful", 0.05, 0.1), Word("world", 0.1, 0.1)]
+    phones = phones_for_words(audio, words)
+    assert {p.word_index for p in phones} == {0, 1, 2}
+    assert [p.phone for p in phones if p.word_index == 0] == ["HH", "AH", "L", "OW"]
+
+
+def test_a_caller_word_past_the_end_of_the_audio_leaves_the_others_aligned(audio_by_file):
+    row = next(r for r in CLIPS if r["file"] == "cmusphinx_goforward.wav")
+    audio = audio_by_file[row["file"]]
+    aligned = align(audio, row["transcript"])
+    late = Word("again", audio.duration + 1.0, audio.duration + 1.5)
+    phones = phones_for_words(audio, [*aligned.words, late])
+    mine = [p for p in phones if p.word_index < len(aligned.words)]
+    assert [(p.phone, p.word_index) for p in mine] == [(p.phone, p.word_index) for p in aligned.phones]
+    assert max(abs(a.start - b.start) for a, b in zip(mine, aligned.phones, strict=True)) <= 1e-3
+    assert [p.phone for p in phones if p.word_index == len(aligned.words)] == ["AH", "G", "EH", "N"]

@@ -358,6 +358,8 @@ class AcousticModel:
         self._scorer = np.ascontiguousarray(weights.transpose(1, 3, 0, 2)).astype(np.float32)
         self.log_mixw = _mixture_weights(folder / "sendump", self.n_streams, self.n_densities, self.mdef.n_senones)
         self.log_tmat = _transitions(folder / "transition_matrices")
+        if self.mdef.senones.shape[1] != 3 or np.isfinite(self.log_tmat[:, 0, 2:]).any():
+            raise ValueError(f"{folder}: the aligner needs three-state left-to-right phone HMMs without skips")
         # each senone's codebook is its CI phone's (phonetically tied mixtures)
         sen2cb = np.full(self.mdef.n_senones, -1, dtype=np.int32)
         sen2cb[self.mdef.senones.ravel()] = np.repeat(self.mdef.base, self.mdef.senones.shape[1])
@@ -397,17 +399,22 @@ class AcousticModel:
         books_of_columns[np.arange(len(senones)), np.searchsorted(books, codebook_of)] = 1.0
         needed = (frames.astype(np.float32) @ books_of_columns) > 0  # (T, books)
         grouped = np.full((n, len(senones)), -np.inf, dtype=np.float32)
-        for i, cb in enumerate(books.tolist()):
-            rows = np.flatnonzero(needed[:, i])
-            if not len(rows):
-                continue
-            a, b = bounds[i], bounds[i + 1]
-            wanted = senones[order[a:b]]
-            total = np.zeros((len(rows), b - a), dtype=np.float32)
-            for s in range(self.n_streams):
-                g = stats[rows, s] @ self._scorer[s][:, cb]  # (rows, k)
-                total += self._mixture(g, self.log_mixw[s][:, wanted], topn)
-            grouped[rows, a:b] = total
+        wanted_grouped = frames[:, order]
+        for start in range(0, n, _SCORE_BLOCK):  # time blocks: a long clip's words each need a few of them
+            block = slice(start, min(n, start + _SCORE_BLOCK))
+            for i, cb in enumerate(books.tolist()):
+                rows = np.flatnonzero(needed[block, i]) + start
+                if not len(rows):
+                    continue
+                a, b = bounds[i], bounds[i + 1]
+                cols = np.flatnonzero(wanted_grouped[block, a:b].any(axis=0)) + a
+                total = np.zeros((len(rows), len(cols)), dtype=np.float32)
+                for s in range(self.n_streams):
+                    g = stats[rows, s] @ self._scorer[s][:, cb]  # (rows, k)
+                    total += self._mixture(g, self.log_mixw[s][:, senones[order[cols]]], topn)
+                grouped[rows[:, None], cols[None, :]] = total
+        if (order == np.arange(len(order))).all():  # the caller already grouped its senones by codebook
+            return grouped
         out = np.empty_like(grouped)
         out[:, order] = grouped
         return out
@@ -439,6 +446,9 @@ class AcousticModel:
             if k + 1 < topn:
                 np.put_along_axis(g, best[:, :, None], -np.inf, axis=2)
         return total
+
+
+_SCORE_BLOCK = 200  # frames: the exact stage scores a codebook's senones block by block, where they are wanted
 
 
 @cache

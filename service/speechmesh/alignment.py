@@ -51,6 +51,9 @@ COARSE_STEP = 3  # the coarse stage scores every third frame
 # Coarse spans are within a coarse frame or two of the exact ones; 150 ms leaves room for a word the coarse
 # stage misplaced by a syllable (benchmarks/alignment_cost.py compares banded with unbanded results).
 BAND_FRAMES = 15
+# An exact search over more than this many frames × states (160 MB of float64 scores) is banded instead.
+MAX_SEARCH_CELLS = 20_000_000
+COARSE_BAND_CELLS = 2_000_000  # a coarse search larger than this first tries a steady-pace band
 CALLER_SLACK_FRAMES = 3  # caller word spans are widened by 30 ms each side: their edges are rarely exact
 # Mean per-frame gap (natural log) between the coarse path and the best context-independent phone state below which
 # the transcript is taken not to match the audio. On real clips their own transcripts score -2.5 and higher (median
@@ -97,25 +100,27 @@ def phones_for_words(audio: Audio, words: list[Word]) -> list[Phone]:
     tokens = [t for toks in per_word for t in toks]
     owner = [i for i, toks in enumerate(per_word) for _ in toks]
     prons = [_pronunciations(t) for t in tokens]
-    spoken = [k for k, p in enumerate(prons) if p[0]]
-    aligned: dict[int, list[tuple[Word, list[Phone]]]] = {}
     samples = _pcm16(audio)
     n_frames = acoustic.n_frames(len(samples))
+    duration = len(samples) / SAMPLE_RATE
+    # tokens to align: those with a pronunciation whose word lies (at least partly) inside the audio
+    spoken = [k for k, p in enumerate(prons) if p[0] and words[owner[k]].start < duration and words[owner[k]].end > 0]
+    aligned: dict[int, list[tuple[Word, list[Phone]]]] = {}
     if spoken and samples.any():
         slots = graphs.chain([prons[k][0] for k in spoken])
         spans = [(words[owner[k]].start, words[owner[k]].end, len(min(prons[k][0], key=len))) for k in spoken]
         windows = _caller_windows(spans, n_frames)
         found = _search(acoustic.features(acoustic.mfcc(samples)), slots, windows)
         if found is not None and found[1] >= MIN_FIT_PER_FRAME:
-            duration = len(samples) / SAMPLE_RATE
             got_words, got_phones = _to_words_and_phones(found[0], [tokens[k] for k in spoken], duration)
             for j, w in enumerate(got_words):
                 ps = [p for p in got_phones if p.word_index == j]
                 aligned.setdefault(owner[spoken[j]], []).append((w, ps))
+    expected = {i: sum(1 for k in spoken if owner[k] == i) for i in range(len(words))}
     phones: list[Phone] = []
     for i, word in enumerate(words):
         mine = aligned.get(i, [])
-        if mine and len(mine) == len(per_word[i]):
+        if mine and len(mine) == expected[i]:
             phones.extend(_rescale(mine, word, i))
         else:
             phones.extend(_spread([p for tok in per_word[i] for p in word_phones(tok)], word, i))
@@ -166,10 +171,11 @@ def _align_tokens(audio: Audio, tokens: list[str]) -> tuple[Alignment, list[int]
     if not samples.any():
         return _failed("the audio is silent", unaligned, notes), []
     optional = {k for k, i in enumerate(kept) if tokens[i] in guessed}
-    needed = MIN_FRAMES_PER_PHONE * sum(len(min(p, key=len)) for k, p in enumerate(prons) if k not in optional)
+    required = [k for k in range(len(kept)) if k not in optional] or list(range(len(kept)))
+    needed = MIN_FRAMES_PER_PHONE * sum(len(min(prons[k], key=len)) for k in required)
     if needed > n_frames:
         return _failed(
-            f"the audio ({duration:.2f} s) is too short to hold the {len(kept) - len(optional)} transcript words "
+            f"the audio ({duration:.3f} s) is too short to hold the {len(required)} transcript word(s) "
             f"(they need at least {needed * FRAME_S:.2f} s)",
             unaligned,
             notes,
@@ -186,7 +192,7 @@ def _align_tokens(audio: Audio, tokens: list[str]) -> tuple[Alignment, list[int]
         guessed = [g for g in guessed if any(tokens[i] == g for i in kept)]
         unaligned = [tokens[i] for i in range(len(tokens)) if i not in set(kept)]
         notes = _notes(missing, passed, guessed)
-    if not kept:
+    if not kept or not np.isfinite(fit):
         return _failed("no transcript word was found in the audio", unaligned, notes), []
     if fit < MIN_FIT_PER_FRAME:
         return _failed(
@@ -195,8 +201,6 @@ def _align_tokens(audio: Audio, tokens: list[str]) -> tuple[Alignment, list[int]
             notes,
         ), []
     words, phones = _to_words_and_phones(entries, [tokens[i] for i in kept], duration)
-    if len(words) != len(kept):
-        return _failed("the aligner returned a different number of words than it was given", unaligned, notes), []
     return Alignment(words, phones, unaligned, True, "; ".join(notes), guessed, fit), kept
 
 
@@ -208,7 +212,7 @@ class _Segment:
     name: str  # the token, or "<sil>" for a pause
     start: int
     frames: int
-    phones: list[tuple[str, int, int]]
+    phones: list  # (name, start frame, frames) of each phone, once built
 
 
 def _search(
@@ -221,13 +225,21 @@ def _search(
     model = acoustic.default_model()
     alignment_graph = graphs.build(model, slots)
     caller_windows = windows is not None
-    coarse_path, fit = _coarse_stage(model, alignment_graph, feats)
+    coarse = _coarse_stage(model, alignment_graph, feats)
+    if coarse is None:
+        return None
+    coarse_path, fit = coarse
     if windows is None:
         windows = _windows_from_path(alignment_graph.slot_of_state[coarse_path * 3], slots, len(feats), COARSE_STEP)
     path = _exact_stage(model, alignment_graph, feats, windows)
     if caller_windows or (path is not None and not _held_by_band(alignment_graph.slot_of_state[path], windows)):
         return None if path is None else (_segments(alignment_graph, slots, path), fit)
-    path = _exact_stage(model, alignment_graph, feats, None)  # the band was wrong: search everywhere
+    # The band was wrong: search everywhere, or where that would hold too many scores, in a band eight times wider.
+    wide = None
+    if len(feats) * alignment_graph.graph.n_states > MAX_SEARCH_CELLS:
+        wide = np.stack([windows[:, 0] - 7 * BAND_FRAMES, windows[:, 1] + 7 * BAND_FRAMES], axis=1)
+        wide = np.clip(wide, 0, len(feats))
+    path = _exact_stage(model, alignment_graph, feats, wide)
     return None if path is None else (_segments(alignment_graph, slots, path), fit)
 
 
@@ -245,20 +257,52 @@ def _held_by_band(slot_path: np.ndarray, windows: np.ndarray) -> bool:
 
 def _coarse_stage(
     model: acoustic.AcousticModel, g: graphs.AlignmentGraph, feats: np.ndarray
-) -> tuple[np.ndarray, float]:
-    """(coarse frames,) path over the one-state-per-phone graph at every ``COARSE_STEP``-th frame, and its fit."""
+) -> tuple[np.ndarray, float] | None:
+    """(coarse frames,) path over the one-state-per-phone graph at every ``COARSE_STEP``-th frame, and its fit;
+    None when the phones do not fit in the frames."""
     coarse = g.coarse(COARSE_STEP)
     frames = feats[::COARSE_STEP]
     reference = model.ci_senones()
-    scores = model.senone_scores(frames, np.concatenate([coarse.senones, reference]), topn=1)
+    senones = np.concatenate([coarse.senones, reference])
+    n_frames, n_states = len(frames), coarse.graph.n_states
+    band = None
+    wanted = None
+    if n_frames * n_states > COARSE_BAND_CELLS:  # a long clip with a long transcript: a steady-pace band first
+        band = _steady_pace_band(n_frames, n_states)
+        wanted = np.zeros((n_frames, len(senones)), dtype=bool)
+        wanted[:, len(coarse.senones) :] = True
+        for start in range(0, n_frames, 64):
+            lo, hi = band[start : start + 64, 0].min(), band[start : start + 64, 1].max()
+            wanted[start : start + 64, np.unique(coarse.phone_columns[lo:hi])] = True
+    scores = model.senone_scores(frames, senones, frames=wanted, topn=1)
     emit = scores[:, : len(coarse.senones)][:, coarse.phone_columns].max(axis=2)  # (coarse frames, states)
     # the coarse graph's states emit columns 0..n-1 of ``emit``
     best_ci = scores[:, len(coarse.senones) :].max(axis=1)
-    path, _ = viterbi(coarse.graph, emit)
+    try:
+        path, _ = viterbi(coarse.graph, emit, active=band)
+    except ValueError:
+        if band is None:
+            return None
+        scores = model.senone_scores(frames, senones, topn=1)  # the band was wrong: everywhere
+        emit = scores[:, : len(coarse.senones)][:, coarse.phone_columns].max(axis=2)
+        try:
+            path, _ = viterbi(coarse.graph, emit)
+        except ValueError:
+            return None
     gap = emit[np.arange(len(path)), path] - best_ci
     in_word = ~coarse.is_pause[path]
     fit = min(float(gap.mean()), float(gap[in_word].mean())) if in_word.any() else -np.inf
     return path, fit
+
+
+def _steady_pace_band(n_frames: int, n_states: int) -> np.ndarray:
+    """(frames, 2) state ranges around a path that goes through the states at an even pace, a fifth of the clip
+    (at least 200 frames) either side."""
+    half = max(n_frames // 5, 200)
+    t = np.arange(n_frames)
+    lo = np.clip((t - half) * n_states // max(n_frames, 1), 0, n_states)
+    hi = np.clip((t + half) * n_states // max(n_frames, 1) + 1, 0, n_states)
+    return np.stack([lo, hi], axis=1)
 
 
 def _windows_from_path(slot_path: np.ndarray, slots: list[graphs.Slot], n_frames: int, step: int) -> np.ndarray:
@@ -304,6 +348,10 @@ def _caller_windows(spans: list[tuple[float, float, int]], n_frames: int) -> np.
         short = MIN_FRAMES_PER_PHONE * n_phones - (b - a)
         if short > 0:
             a, b = a - (short + 1) // 2, b + (short + 1) // 2
+        if b > n_frames:  # moved back inside the audio rather than cut short
+            a, b = a - (b - n_frames), n_frames
+        if a < 0:
+            a, b = 0, b - a
         word_windows.append((a, b))
     ends = [0] + [b for _, b in word_windows]
     starts = [a for a, _ in word_windows] + [n_frames]
@@ -326,9 +374,14 @@ def _exact_stage(
         slot_frames = np.zeros((n, len(windows)), dtype=bool)
         for k, (a, b) in enumerate(windows):
             slot_frames[a:b, k] = True
-    uses = np.zeros((slot_frames.shape[1], len(g.senones)), dtype=np.float32)  # which slots use each column
-    uses[g.slot_of_state, g.graph.column] = 1.0
-    wanted = (slot_frames.astype(np.float32) @ uses) > 0  # (T, columns): the frames each column is needed at
+    if windows is None:
+        wanted = None
+    else:  # (T, columns): the frames each column is needed at, slot by slot
+        wanted = np.zeros((n, len(g.senones)), dtype=bool)
+        bounds = np.searchsorted(g.slot_of_state, np.arange(len(windows) + 1))
+        for k, (a, b) in enumerate(windows.tolist()):
+            if b > a:
+                wanted[a:b, np.unique(g.graph.column[bounds[k] : bounds[k + 1]])] = True
     scores = model.senone_scores(feats, g.senones, frames=wanted, topn=2)
     # A state may use the frames its slot's window holds, and those of a column's other slots that lie within the
     # range of states active at the frame: a little looser than the band, never tighter.
@@ -400,7 +453,7 @@ def _to_words_and_phones(
             continue
         k = len(words)
         w_start, w_end = _clip(seg.start * FRAME_S, (seg.start + seg.frames) * FRAME_S, duration)
-        words.append(Word(tokens[k] if k < len(tokens) else seg.name, w_start, w_end))
+        words.append(Word(tokens[k], w_start, w_end))
         for phone, p_start, p_len in seg.phones:
             ps, pe = _clip(p_start * FRAME_S, (p_start + p_len) * FRAME_S, w_end)
             phones.append(Phone(phone, max(ps, w_start), pe, k))

@@ -80,8 +80,8 @@ class AlignmentGraph:
     is_pause: np.ndarray  # (states,) bool
 
     def coarse(self, step: int) -> CoarseGraph:
-        """Each phone HMM (states 3k, 3k+1, 3k+2) collapsed to its middle state, for frames ``step`` apart: a
-        phone can then last one coarse frame. Edges between HMMs are kept, their weights (pause and word
+        """Each phone HMM (states 3k, 3k+1, 3k+2) collapsed to one state, for frames ``step`` apart: a phone can
+        then last one coarse frame. Edges between HMMs are kept, their weights (pause and word
         penalties) scaled by 1/``step`` as the acoustic evidence they are weighed against is."""
         g = self.graph
         node_src, node_dst = g.src // 3, g.dst // 3
@@ -232,7 +232,7 @@ def build(model: AcousticModel, slots: list[Slot]) -> AlignmentGraph:
     # which contexts each branch's first and last phones need
     lefts = [[set() for _ in row] for row in branches]
     rights = [[set() for _ in row] for row in branches]
-    starts, can_end_empty = reachable(-1)
+    starts, _ = reachable(-1)
     for j in starts:
         for v in range(len(branches[j])):
             lefts[j][v].add(SILENCE)
@@ -266,10 +266,15 @@ def build(model: AcousticModel, slots: list[Slot]) -> AlignmentGraph:
             if can_end:
                 for last, out in br.exit_states(SILENCE):
                     end[last] = out
-    graph = StateGraph.build(b.states, b.edges, start, end)
     senones = np.empty(len(b.columns), dtype=np.int64)
     for senone, col in b.columns.items():
         senones[col] = senone
+    # columns grouped by codebook, the order the scorer works in (it then needs no reordering copy)
+    order = np.argsort(model.senone_codebook[senones], kind="stable")
+    renumber = np.empty_like(order)
+    renumber[order] = np.arange(len(order))
+    senones = senones[order]
+    graph = StateGraph.build(renumber[b.states].tolist(), b.edges, start, end)
     slot_of_state = np.array([lab.slot for lab in b.labels], dtype=np.int64)
     is_pause = np.array([slots[lab.slot].is_pause for lab in b.labels], dtype=bool)
     return AlignmentGraph(graph, senones, b.labels, slot_of_state, is_pause)

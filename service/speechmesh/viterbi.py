@@ -56,41 +56,56 @@ def viterbi(graph: StateGraph, scores: np.ndarray, active: np.ndarray | None = N
     than the shortest path through the graph, or none inside the band).
     """
     n_frames = len(scores)
+    n_states = graph.n_states
     first = np.flatnonzero(np.r_[True, graph.dst[1:] != graph.dst[:-1]])  # each state's first incoming edge
     edge_at = np.r_[first, len(graph.dst)].tolist()
-    delta = np.full((n_frames, graph.n_states), -np.inf)
     if active is None:
-        active = np.tile([0, graph.n_states], (n_frames, 1))
+        active = np.tile([0, n_states], (n_frames, 1))
     ranges = active.tolist()  # plain ints: this loop runs once per frame, and bands change slowly
+    # Only each frame's band of scores is kept (memory ~ frames × band, not frames × states); the search reads
+    # the previous frame from a full-length buffer whose band is reset once it is two frames old.
+    rows: list[np.ndarray] = [np.empty(0)] * n_frames
+    prev, cur = np.full(n_states, -np.inf), np.full(n_states, -np.inf)
     blocks: dict[tuple[int, int], tuple] = {}  # (lo, hi) -> the edges into those states, ready to use
     lo, hi = ranges[0]
-    delta[0, lo:hi] = graph.start[lo:hi] + scores[0][graph.column[lo:hi]]
+    prev[lo:hi] = graph.start[lo:hi] + scores[0][graph.column[lo:hi]]
+    rows[0] = prev[lo:hi].copy()
     for t in range(1, n_frames):
+        if t >= 2:
+            cur[ranges[t - 2][0] : ranges[t - 2][1]] = -np.inf
         lo, hi = ranges[t]
-        if hi <= lo:
-            continue
-        block = blocks.get((lo, hi))
-        if block is None:
-            a, b = edge_at[lo], edge_at[hi]
-            block = blocks[(lo, hi)] = (graph.src[a:b], graph.logp[a:b], first[lo:hi] - a, graph.column[lo:hi])
-        src, logp, starts, column = block
-        candidates = delta[t - 1][src]
-        candidates += logp
-        row = delta[t, lo:hi]
-        np.maximum.reduceat(candidates, starts, out=row)
-        row += scores[t][column]
-    final = delta[-1] + graph.end
+        if hi > lo:
+            block = blocks.get((lo, hi))
+            if block is None:
+                a, b = edge_at[lo], edge_at[hi]
+                block = blocks[(lo, hi)] = (graph.src[a:b], graph.logp[a:b], first[lo:hi] - a, graph.column[lo:hi])
+            src, logp, starts, column = block
+            candidates = prev[src]
+            candidates += logp
+            row = cur[lo:hi]
+            np.maximum.reduceat(candidates, starts, out=row)
+            row += scores[t][column]
+            rows[t] = row.copy()
+        prev, cur = cur, prev
+    lo, hi = ranges[-1]
+    final = np.full(n_states, -np.inf)
+    final[lo:hi] = rows[-1] + graph.end[lo:hi] if hi > lo else -np.inf
     state = int(np.argmax(final))
     total = float(final[state])
     if not np.isfinite(total):
         raise ValueError("no path through the graph fits the frames")
     # Back through the frames with plain floats: each state has only a few incoming edges.
-    incoming = [[] for _ in range(graph.n_states)]
+    incoming: list[list[tuple[int, float]]] = [[] for _ in range(n_states)]
     for a, b, p in zip(graph.src.tolist(), graph.dst.tolist(), graph.logp.tolist(), strict=True):
         incoming[b].append((a, p))
     path = [state] * n_frames
     for t in range(n_frames - 1, 0, -1):
-        prev = delta[t - 1]
-        state = max(incoming[state], key=lambda edge: prev[edge[0]] + edge[1])[0]
+        row, lo = rows[t - 1], ranges[t - 1][0]
+        hi = lo + len(row)
+
+        def score(edge: tuple[int, float], row=row, lo=lo, hi=hi) -> float:
+            return row[edge[0] - lo] + edge[1] if lo <= edge[0] < hi else -np.inf
+
+        state = max(incoming[state], key=score)[0]
         path[t - 1] = state
     return np.asarray(path, dtype=np.int64), total
