@@ -177,6 +177,7 @@ def main(argv: list[str] | None = None) -> int:
             if [ph for ph, _ in got] == [ph for ph, _ in want]:
                 same[label] += 1
                 phone_diffs[label] += [abs(a - b) * 10.0 for (_, a), (_, b) in zip(got, want, strict=True)]
+    long_clip = _long_clip(ps)
     report = {
         "machine": machine(),
         "clips": len(data),
@@ -196,10 +197,34 @@ def main(argv: list[str] | None = None) -> int:
             "other_transcript_median": round(float(np.nanmedian(fit_other)), 2),
         },
         "band_frames": A.BAND_FRAMES,
+        "long_clip": long_clip,
     }
     print(report)
     publish(args.write, TITLE, render(report), report, RESULTS)
     return 0
+
+
+def _long_clip(ps: Pocketsphinx, seconds: float = 110.0) -> dict:
+    """One long request: ../shared/corpus clips end to end (about ``seconds``) with their transcripts joined."""
+    from speechmesh.audio import Audio
+
+    with open(SHARED / "corpus" / "manifest.tsv", newline="") as f:
+        rows = list(csv.DictReader(f, delimiter="\t"))
+    parts, text, total = [], [], 0.0
+    for r in rows:
+        audio = decode_audio(SHARED / "corpus" / r["file"])
+        parts.append(audio.samples)
+        text.append(r["transcript"])
+        total += audio.duration
+        if total >= seconds:
+            break
+    audio = Audio(np.concatenate(parts).astype(np.float32), 16000)
+    mine, t_np = timed(A.align, audio, " ".join(text))
+    words = [w.word for w in mine.words]
+    _, t_ps = timed(ps.align, A._pcm16(audio).tobytes(), words)
+    return {"audio_seconds": round(audio.duration, 1), "words": len(words), "aligned": mine.ok,
+            "cpu_ms_per_audio_s": {"pocketsphinx": round(1000 * t_ps / audio.duration, 2),
+                                   "numpy": round(1000 * t_np / audio.duration, 2)}}  # fmt: skip
 
 
 def _fit_in(message: str) -> float:
@@ -222,13 +247,14 @@ def render(r: dict) -> str:
         return f"{x.get('p50')} / {x.get('p95')} / {x.get('max')}" if x.get("n") else "–"
 
     n = r["compared"]
+    lc = r["long_clip"]
     lines = [
         f"## {TITLE}",
         "",
         f"pocketsphinx's two-pass alignment (the aligner before, word search then phone/state search, `-topn 2`) "
         f"against the numpy aligner that replaced it (`alignment.py`: the same acoustic model, one exact search), "
         f"on {r['clips']} real clips ({r['audio_seconds']} s: ../shared/speech and every {r['corpus_step']}th clip of "
-        "../shared/corpus), each with its transcript. CPU: the thread's CPU time per second of audio, BLAS on one "
+        "../shared/corpus), each with its transcript, and one long request (corpus clips end to end). CPU: the thread's CPU time per second of audio, BLAS on one "
         "thread. Boundaries against pocketsphinx's (ms, p50 / p95 / max): phone starts over the clips where both "
         "chose the same phones and pauses, word edges over every clip. "
         f"Machine: {r['machine']}. Command: `.venv/bin/python benchmarks/alignment_cost.py --write "
@@ -242,6 +268,8 @@ def render(r: dict) -> str:
         f"{b(w['numpy_unbanded'])} |",
         f"| numpy, caller word timestamps (`phones_for_words`) | {c['numpy_caller_words']} | – | "
         f"{b(r['caller_words_phone_starts_ms'])} (against the transcript's) | (the caller's, kept) |",
+        f"| one long request ({lc['audio_seconds']} s, {lc['words']} words), pocketsphinx / numpy | "
+        f"{lc['cpu_ms_per_audio_s']['pocketsphinx']} / {lc['cpu_ms_per_audio_s']['numpy']} | – | – | – |",
         "",
         f"Fit per frame (the mismatch check, threshold {f['threshold']}): own transcript min {f['own_transcript_min']}, "
         f"median {f['own_transcript_median']}; another clip's transcript max {f['other_transcript_max']}, median "
