@@ -37,6 +37,7 @@ from rest_common import ROOT, machine, publish, results_note  # noqa: E402
 
 from speechmesh import alignment as A  # noqa: E402
 from speechmesh.audio import decode_audio  # noqa: E402
+from speechmesh.pronunciations import pronounce  # noqa: E402
 from speechmesh.words import Word  # noqa: E402
 
 TITLE = "Forced alignment: CPU and boundaries"
@@ -73,7 +74,7 @@ class Pocketsphinx:
         dec = self.dec
         for word in words:
             if not dec.lookup_word(word):  # a guessed pronunciation, as the old aligner added them
-                dec.add_word(word, " ".join(A.word_phones(word)), True)
+                dec.add_word(word, " ".join(pronounce(word)), True)
         dec.set_align_text(" ".join(words))
         for second in (False, True):
             if second:

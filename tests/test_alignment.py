@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 
 from shared_data import SPEECH
-from speechmesh.alignment import Alignment, align, guess_pronunciation, phones_for_words
+from speechmesh.alignment import Alignment, align, phones_for_words
 from speechmesh.audio import Audio, audio_from_array, decode_audio
 from speechmesh.errors import InvalidTextError
+from speechmesh.pronunciations import guess_pronunciation
 from speechmesh.text import normalise_transcript
 from speechmesh.words import Phone, Word
 

@@ -395,11 +395,9 @@ class AcousticModel:
         # codebook by codebook, on the frames its wanted senones need; columns grouped by codebook meanwhile
         order = np.argsort(codebook_of, kind="stable")
         bounds = np.searchsorted(codebook_of[order], books, side="left").tolist() + [len(order)]
-        books_of_columns = np.zeros((len(senones), len(books)), dtype=np.float32)
-        books_of_columns[np.arange(len(senones)), np.searchsorted(books, codebook_of)] = 1.0
-        needed = (frames.astype(np.float32) @ books_of_columns) > 0  # (T, books)
-        grouped = np.full((n, len(senones)), -np.inf, dtype=np.float32)
         wanted_grouped = frames[:, order]
+        needed = np.logical_or.reduceat(wanted_grouped, bounds[:-1], axis=1)  # (T, books)
+        grouped = np.full((n, len(senones)), -np.inf, dtype=np.float32)
         for start in range(0, n, _SCORE_BLOCK):  # time blocks: a long clip's words each need a few of them
             block = slice(start, min(n, start + _SCORE_BLOCK))
             for i, cb in enumerate(books.tolist()):

@@ -39,7 +39,7 @@ import numpy as np
 from . import acoustic
 from . import alignment_graph as graphs
 from .audio import SAMPLE_RATE, Audio, resample_16k
-from .pronunciations import VOWEL_PHONES, guess_pronunciation, lookup, variants
+from .pronunciations import VOWEL_PHONES, pronounce, pronunciations
 from .text import normalise_transcript, validate_transcript
 from .viterbi import viterbi
 from .words import Phone, Word
@@ -83,8 +83,7 @@ def align(audio: Audio, transcript: str) -> Alignment:
     Raises InvalidTextError only for a transcript that is not usable text at all (see validate_transcript).
     """
     tokens = normalise_transcript(validate_transcript(transcript))
-    result, _ = _align_tokens(audio, tokens)
-    return result
+    return _align_tokens(audio, tokens)
 
 
 def phones_for_words(audio: Audio, words: list[Word]) -> list[Phone]:
@@ -99,7 +98,7 @@ def phones_for_words(audio: Audio, words: list[Word]) -> list[Phone]:
     per_word = [normalise_transcript(w.word) for w in words]
     tokens = [t for toks in per_word for t in toks]
     owner = [i for i, toks in enumerate(per_word) for _ in toks]
-    prons = [_pronunciations(t) for t in tokens]
+    prons = [pronunciations(t) for t in tokens]
     samples = _pcm16(audio)
     n_frames = acoustic.n_frames(len(samples))
     duration = len(samples) / SAMPLE_RATE
@@ -123,41 +122,26 @@ def phones_for_words(audio: Audio, words: list[Word]) -> list[Phone]:
         if mine and len(mine) == expected[i]:
             phones.extend(_rescale(mine, word, i))
         else:
-            phones.extend(_spread([p for tok in per_word[i] for p in word_phones(tok)], word, i))
+            phones.extend(_spread([p for tok in per_word[i] for p in pronounce(tok)], word, i))
     return phones
-
-
-def word_phones(word: str) -> list[str]:
-    """The phones of one normalised token without aligning: the dictionary's, else a guess, else none."""
-    prons, _ = _pronunciations(word)
-    return list(prons[0]) if prons else []
 
 
 # ---------------------------------------------------------------- alignment proper
 
 
-def _pronunciations(token: str) -> tuple[tuple[tuple[str, ...], ...], bool]:
-    """(pronunciations, guessed) of a token; no pronunciations when it has no Latin letters."""
-    found = variants(token)
-    if found:
-        return found, False
-    guess = guess_pronunciation(token, lookup)
-    return ((tuple(guess),), True) if guess else ((), False)
-
-
-def _align_tokens(audio: Audio, tokens: list[str]) -> tuple[Alignment, list[int]]:
-    """Align normalised tokens; also return, for each aligned word, the index of its token."""
+def _align_tokens(audio: Audio, tokens: list[str]) -> Alignment:
+    """Align normalised tokens."""
     samples = _pcm16(audio)
     duration = len(samples) / SAMPLE_RATE
     n_frames = acoustic.n_frames(len(samples))
     if not tokens:
-        return Alignment(ok=False, message="the transcript has no words that can be spoken"), []
+        return Alignment(ok=False, message="the transcript has no words that can be spoken")
     kept: list[int] = []
     missing: list[str] = []  # no pronunciation at all
     guessed: list[str] = []
     prons: list[tuple[tuple[str, ...], ...]] = []
     for i, tok in enumerate(tokens):
-        found, was_guessed = _pronunciations(tok)
+        found, was_guessed = pronunciations(tok)
         if not found:
             missing.append(tok)
             continue
@@ -167,9 +151,9 @@ def _align_tokens(audio: Audio, tokens: list[str]) -> tuple[Alignment, list[int]
         prons.append(found)
     unaligned, notes = list(missing), _notes(missing, [], guessed)
     if not kept:
-        return Alignment(ok=False, unaligned=unaligned, message="; ".join(notes)), []
+        return Alignment(ok=False, unaligned=unaligned, message="; ".join(notes))
     if not samples.any():
-        return _failed("the audio is silent", unaligned, notes), []
+        return _failed("the audio is silent", unaligned, notes)
     optional = {k for k, i in enumerate(kept) if tokens[i] in guessed}
     required = [k for k in range(len(kept)) if k not in optional] or list(range(len(kept)))
     needed = MIN_FRAMES_PER_PHONE * sum(len(min(prons[k], key=len)) for k in required)
@@ -179,11 +163,11 @@ def _align_tokens(audio: Audio, tokens: list[str]) -> tuple[Alignment, list[int]
             f"(they need at least {needed * FRAME_S:.2f} s)",
             unaligned,
             notes,
-        ), []
+        )
     slots = graphs.chain(list(prons), optional)
     found = _search(acoustic.features(acoustic.mfcc(samples)), slots, None)
     if found is None:
-        return _failed("the transcript does not match the audio (no alignment path)", unaligned, notes), []
+        return _failed("the transcript does not match the audio (no alignment path)", unaligned, notes)
     entries, fit = found
     spoken = [slots[e.slot].token for e in entries if not slots[e.slot].is_pause]
     if len(spoken) < len(kept):
@@ -193,15 +177,15 @@ def _align_tokens(audio: Audio, tokens: list[str]) -> tuple[Alignment, list[int]
         unaligned = [tokens[i] for i in range(len(tokens)) if i not in set(kept)]
         notes = _notes(missing, passed, guessed)
     if not kept or not np.isfinite(fit):
-        return _failed("no transcript word was found in the audio", unaligned, notes), []
+        return _failed("no transcript word was found in the audio", unaligned, notes)
     if fit < MIN_FIT_PER_FRAME:
         return _failed(
             f"the transcript does not match the audio (fit {fit:.1f} per frame, below {MIN_FIT_PER_FRAME:g})",
             unaligned,
             notes,
-        ), []
+        )
     words, phones = _to_words_and_phones(entries, [tokens[i] for i in kept], duration)
-    return Alignment(words, phones, unaligned, True, "; ".join(notes), guessed, fit), kept
+    return Alignment(words, phones, unaligned, True, "; ".join(notes), guessed, fit)
 
 
 @dataclass
@@ -212,7 +196,7 @@ class _Segment:
     name: str  # the token, or "<sil>" for a pause
     start: int
     frames: int
-    phones: list  # (name, start frame, frames) of each phone, once built
+    phones: list[tuple[str, int, int]]  # (name, start frame, frames) of each phone
 
 
 def _search(
@@ -274,21 +258,18 @@ def _coarse_stage(
         for start in range(0, n_frames, 64):
             lo, hi = band[start : start + 64, 0].min(), band[start : start + 64, 1].max()
             wanted[start : start + 64, np.unique(coarse.phone_columns[lo:hi])] = True
-    scores = model.senone_scores(frames, senones, frames=wanted, topn=1)
-    emit = scores[:, : len(coarse.senones)][:, coarse.phone_columns].max(axis=2)  # (coarse frames, states)
-    # the coarse graph's states emit columns 0..n-1 of ``emit``
-    best_ci = scores[:, len(coarse.senones) :].max(axis=1)
-    try:
-        path, _ = viterbi(coarse.graph, emit, active=band)
-    except ValueError:
-        if band is None:
-            return None
-        scores = model.senone_scores(frames, senones, topn=1)  # the band was wrong: everywhere
-        emit = scores[:, : len(coarse.senones)][:, coarse.phone_columns].max(axis=2)
+    attempts = [(band, wanted)] if band is None else [(band, wanted), (None, None)]  # then, the band wrong: anywhere
+    for band, wanted in attempts:
+        scores = model.senone_scores(frames, senones, frames=wanted, topn=1)
+        emit = scores[:, : len(coarse.senones)][:, coarse.phone_columns].max(axis=2)  # state k emits column k
         try:
-            path, _ = viterbi(coarse.graph, emit)
+            path, _ = viterbi(coarse.graph, emit, active=band)
+            break
         except ValueError:
-            return None
+            continue
+    else:
+        return None
+    best_ci = scores[:, len(coarse.senones) :].max(axis=1)
     gap = emit[np.arange(len(path)), path] - best_ci
     in_word = ~coarse.is_pause[path]
     fit = min(float(gap.mean()), float(gap[in_word].mean())) if in_word.any() else -np.inf
@@ -368,60 +349,55 @@ def _exact_stage(
 ) -> np.ndarray | None:
     """(frames,) best state path, each slot's states held to its ``windows`` (None: anywhere); None: no path."""
     n = len(feats)
+    starts = g.slot_starts
     if windows is None:
-        slot_frames = np.ones((n, int(g.slot_of_state.max()) + 1), dtype=bool)
+        slot_frames = np.ones((n, len(starts) - 1), dtype=bool)
+        wanted = None
     else:
         slot_frames = np.zeros((n, len(windows)), dtype=bool)
-        for k, (a, b) in enumerate(windows):
-            slot_frames[a:b, k] = True
-    if windows is None:
-        wanted = None
-    else:  # (T, columns): the frames each column is needed at, slot by slot
-        wanted = np.zeros((n, len(g.senones)), dtype=bool)
-        bounds = np.searchsorted(g.slot_of_state, np.arange(len(windows) + 1))
+        wanted = np.zeros((n, len(g.senones)), dtype=bool)  # (T, columns): the frames each column is needed at
         for k, (a, b) in enumerate(windows.tolist()):
+            slot_frames[a:b, k] = True
             if b > a:
-                wanted[a:b, np.unique(g.graph.column[bounds[k] : bounds[k + 1]])] = True
+                wanted[a:b, np.unique(g.graph.column[starts[k] : starts[k + 1]])] = True
     scores = model.senone_scores(feats, g.senones, frames=wanted, topn=2)
     # A state may use the frames its slot's window holds, and those of a column's other slots that lie within the
     # range of states active at the frame: a little looser than the band, never tighter.
     try:
-        path, _ = viterbi(g.graph, scores, active=_state_ranges(slot_frames, g.slot_of_state))
+        path, _ = viterbi(g.graph, scores, active=_state_ranges(slot_frames, starts))
     except ValueError:
         return None
     return path
 
 
-def _state_ranges(slot_frames: np.ndarray, slot_of_state: np.ndarray) -> np.ndarray:
-    """(T, 2) [first, last+1) state of the slots active at each frame: states are numbered slot by slot."""
+def _state_ranges(slot_frames: np.ndarray, slot_starts: np.ndarray) -> np.ndarray:
+    """(T, 2) [first, last+1) state of the slots active at each frame: states are numbered slot by slot, slot k's
+    from ``slot_starts[k]`` to ``slot_starts[k + 1]``."""
     n_slots = slot_frames.shape[1]
-    first_state = np.searchsorted(slot_of_state, np.arange(n_slots), side="left")
-    end_state = np.searchsorted(slot_of_state, np.arange(n_slots), side="right")
     any_active = slot_frames.any(axis=1)
     lo_slot = np.argmax(slot_frames, axis=1)
     hi_slot = n_slots - 1 - np.argmax(slot_frames[:, ::-1], axis=1)
-    ranges = np.stack([first_state[lo_slot], end_state[hi_slot]], axis=1)
+    ranges = np.stack([slot_starts[lo_slot], slot_starts[hi_slot + 1]], axis=1)
     ranges[~any_active] = 0
     return ranges
 
 
 def _segments(g: graphs.AlignmentGraph, slots: list[graphs.Slot], path: np.ndarray) -> list[_Segment]:
     """The slots a state path goes through, with the frames of their phones."""
-    labels = [g.labels[s] for s in path]
     segments: list[_Segment] = []
-    for t, lab in enumerate(labels):
-        if not segments or segments[-1].slot != lab.slot:
+    runs: list[list] = []  # per segment: [phone index, start frame, frames] of each phone
+    for t, lab in enumerate(g.labels[s] for s in path):
+        if not segments or segments[-1].slot != lab.slot:  # a path visits a slot once, in one pronunciation
             slot = slots[lab.slot]
-            name = "<sil>" if slot.is_pause else str(slot.token)
-            segments.append(_Segment(lab.slot, name, t, 0, []))
-        seg = segments[-1]
-        seg.frames += 1
-        phone = slots[lab.slot].pronunciations[lab.variant][lab.phone]
-        if not seg.phones or seg.phones[-1][3] != (lab.variant, lab.phone):
-            seg.phones.append([phone, t, 0, (lab.variant, lab.phone)])
-        seg.phones[-1][2] += 1
-    for seg in segments:
-        seg.phones = [(p, a, d) for p, a, d, _ in seg.phones]
+            segments.append(_Segment(lab.slot, "<sil>" if slot.is_pause else str(slot.token), t, 0, []))
+            runs.append([])
+        segments[-1].frames += 1
+        if not runs[-1] or runs[-1][-1][0] != lab.phone:
+            runs[-1].append([lab.phone, t, 0])
+        runs[-1][-1][2] += 1
+    for seg, phones in zip(segments, runs, strict=True):
+        pron = slots[seg.slot].pronunciations[g.labels[path[seg.start]].variant]
+        seg.phones = [(pron[i], a, d) for i, a, d in phones]
     return segments
 
 

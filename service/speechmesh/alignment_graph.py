@@ -14,6 +14,8 @@ Penalties are pocketsphinx's, in natural-log units: a pause costs ``lw·ln(silpr
 
 from __future__ import annotations
 
+import functools
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -78,6 +80,11 @@ class AlignmentGraph:
     labels: list[StateLabel]  # per state
     slot_of_state: np.ndarray  # (states,) non-decreasing: states are numbered slot by slot
     is_pause: np.ndarray  # (states,) bool
+
+    @functools.cached_property
+    def slot_starts(self) -> np.ndarray:
+        """(slots + 1,) the first state of each slot, then the number of states."""
+        return np.searchsorted(self.slot_of_state, np.arange(int(self.slot_of_state[-1]) + 2))
 
     def coarse(self, step: int) -> CoarseGraph:
         """Each phone HMM (states 3k, 3k+1, 3k+2) collapsed to one state, for frames ``step`` apart: a phone can
@@ -164,16 +171,13 @@ class _Branch:
                 for right in rights:
                     self.pairs[(left, right)] = b.hmm(b.triphone(phones, 0, left, right), self.label(0))
             return
-        if len(phones) > 2:
-            prev = None
-            for i in range(1, len(phones) - 1):
-                first, last, out = b.hmm(b.triphone(phones, i, phones[i - 1], phones[i + 1]), self.label(i))
-                if prev is None:
-                    self.middle = (first, last, out)
-                else:
-                    b.edges.append((prev[0], first, prev[1]))
-                prev = (last, out)
-            self.middle = (self.middle[0], prev[0], prev[1])
+        if len(phones) > 2:  # the phones between the first and the last, one chain
+            chain = [
+                b.hmm(b.triphone(phones, i, phones[i - 1], phones[i + 1]), self.label(i))
+                for i in range(1, len(phones) - 1)
+            ]
+            b.edges += [(last, first, out) for (_, last, out), (first, _, _) in itertools.pairwise(chain)]
+            self.middle = (chain[0][0], chain[-1][1], chain[-1][2])
         heads = {}
         for left in lefts:
             first, last, out = b.hmm(b.triphone(phones, 0, left, phones[1]), self.label(0))
@@ -229,6 +233,7 @@ def build(model: AcousticModel, slots: list[Slot]) -> AlignmentGraph:
     def penalty(j: int) -> float:
         return PAUSE_PENALTY if slots[j].is_pause else WORD_PENALTY
 
+    after = [reachable(i) for i in range(n)]
     # which contexts each branch's first and last phones need
     lefts = [[set() for _ in row] for row in branches]
     rights = [[set() for _ in row] for row in branches]
@@ -237,7 +242,7 @@ def build(model: AcousticModel, slots: list[Slot]) -> AlignmentGraph:
         for v in range(len(branches[j])):
             lefts[j][v].add(SILENCE)
     for i in range(n):
-        nexts, can_end = reachable(i)
+        nexts, can_end = after[i]
         for br in branches[i]:
             for j in nexts:
                 for nb in branches[j]:
@@ -256,7 +261,7 @@ def build(model: AcousticModel, slots: list[Slot]) -> AlignmentGraph:
                 start[state] = penalty(j)
     end: dict[int, float] = {}
     for i in range(n):
-        nexts, can_end = reachable(i)
+        nexts, can_end = after[i]
         for br in branches[i]:
             for j in nexts:
                 for nb in branches[j]:

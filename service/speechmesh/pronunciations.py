@@ -12,6 +12,8 @@ import bisect
 import re
 from functools import cache, lru_cache
 
+import numpy as np
+
 from .acoustic import model_dir
 
 PHONE_SET = frozenset(
@@ -26,8 +28,6 @@ def _dictionary() -> tuple[bytes, list[int]]:
     variants right after it, so a lookup is a binary search: nothing is parsed until a word is asked for, which
     keeps a cold start from reading 134k entries."""
     data = (model_dir() / "cmudict-en-us.dict").read_bytes()
-    import numpy as np
-
     starts = np.r_[0, np.flatnonzero(np.frombuffer(data, np.uint8) == ord("\n")) + 1]
     return data, starts[starts < len(data)].tolist()
 
@@ -63,9 +63,20 @@ def lookup(word: str) -> list[str] | None:
     return list(found[0]) if found else None
 
 
-def pronounce(word: str) -> list[str] | None:
-    """The dictionary's pronunciation of ``word``, else a guessed one, else None (no Latin letters)."""
-    return lookup(word) or guess_pronunciation(word, lookup)
+def pronunciations(word: str) -> tuple[tuple[tuple[str, ...], ...], bool]:
+    """(pronunciations, guessed) of a normalised word: the dictionary's variants, else one guessed; none when the
+    word has no Latin letters."""
+    found = variants(word)
+    if found:
+        return found, False
+    guess = guess_pronunciation(word, lookup)
+    return ((tuple(guess),), True) if guess else ((), False)
+
+
+def pronounce(word: str) -> list[str]:
+    """The main pronunciation of a normalised word (``pronunciations``' first), [] if it has none."""
+    found, _ = pronunciations(word)
+    return list(found[0]) if found else []
 
 
 _CLITICS = {"s": None, "ll": ["L"], "re": ["R"], "ve": ["V"], "d": ["D"], "m": ["M"], "t": ["T"]}

@@ -343,13 +343,14 @@ class WordTrack:
 
 def dictionary_phones(words: Sequence[Word]) -> list[Phone]:
     """Phones for timed words without aligning audio: each word's pronunciation spread over its span."""
-    from .alignment import _spread, word_phones
+    from .alignment import _spread
+    from .pronunciations import pronounce
     from .text import normalise_transcript
 
     return [
         p
         for i, w in enumerate(words)
-        for p in _spread([x for t in normalise_transcript(w.word) for x in word_phones(t)], w, i)
+        for p in _spread([x for t in normalise_transcript(w.word) for x in pronounce(t)], w, i)
     ]
 
 
